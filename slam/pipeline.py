@@ -20,6 +20,7 @@ from . import backend as be
 from . import place as pl
 from .classical import FeatureSource
 from .keyframes import KeyframeCriteria
+from .local_ba import LocalBAConfig
 from .matching import match
 from .tracker import Tracker, TrackerConfig
 from .types import FrameFeatures, Keyframe
@@ -68,7 +69,8 @@ def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
 
 def tracker_config(cfg: dict) -> TrackerConfig:
     t = dict(cfg["tracker"])
-    return TrackerConfig(**t, seed=int(cfg["seed"]), keyframe=KeyframeCriteria(**cfg["keyframe"]))
+    return TrackerConfig(**t, seed=int(cfg["seed"]), keyframe=KeyframeCriteria(**cfg["keyframe"]),
+                         local_ba=LocalBAConfig(**cfg["local_ba"]))
 
 
 class _Backend:

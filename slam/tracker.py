@@ -10,6 +10,11 @@ the prior, so the run never stops.
 Scale: with learned depth, the network's scale. Monocular (no depth): the first baseline has length
 ``init_scale`` (1 unit, or the length the prior gives on re-initialisation); triangulated keypoint
 depths carry that scale from keyframe to keyframe, so it drifts slowly.
+
+At each new keyframe the last ``local_ba.window`` keyframes of the segment and the landmark tracks
+they share are bundle-adjusted (slam.local_ba), the oldest ``local_ba.fixed`` held; the adjusted
+depths are what the next frames are tracked on, and the odometry edges the back end gets are the
+adjusted relative poses.
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ import numpy as np
 from .geometry_est import (backproject, parallax_deg, pose_essential, pose_pnp, project, reprojection_errors,
                            transform, triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
+from .local_ba import LocalBAConfig, associate, refine_window
 from .matching import match
 from .types import FrameFeatures, Keyframe, TrackResult
 
@@ -49,14 +55,24 @@ class TrackerConfig:
     init_max_frames: int = 30
     min_triangulation_deg: float = 0.5
     rescale_triangulation: bool = False
+    densify_min_deg: float = 2.0
     seed: int = 0
     keyframe: KeyframeCriteria = field(default_factory=KeyframeCriteria)
+    local_ba: LocalBAConfig = field(default_factory=LocalBAConfig)
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation block projected back onto SO(3) (repeated products drift off it)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
     return out
 
 
@@ -98,13 +114,27 @@ class Tracker:
         self._pending: list[tuple[int, FrameFeatures, np.ndarray, float]] = []  # monocular init
         self._init_scale = 1.0
         self._baselines: list[float] = []
+        self._next_landmark = 0
+        self.ba_stats: list[dict] = []  # one entry per local bundle adjustment that ran
+        self._ba_window: list[int] = []  # keyframe ids of the last adjusted window
 
     # ------------------------------------------------------------------ helpers
     def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
-        """Adopt optimised keyframe poses (only the relative poses of frames are kept)."""
+        """Adopt optimised keyframe poses (only the relative poses of frames are kept).
+
+        The keyframes of the last bundle-adjusted window move as one rigid block with the oldest of
+        them: their relative poses (which agree with their keypoint depths) are the adjustment's,
+        the pose graph only says where the block is.
+        """
+        win = [k for k in self._ba_window if k in self.keyframes and k in poses]
+        if win:
+            anchor = self.keyframes[win[0]]
+            C = np.asarray(poses[win[0]], np.float64) @ _inv(anchor.T_world_cam)
         for kf_id, T in poses.items():
-            if kf_id in self.keyframes:
+            if kf_id in self.keyframes and kf_id not in win:
                 self.keyframes[kf_id].T_world_cam = np.asarray(T, np.float64)
+        for kf_id in win:
+            self.keyframes[kf_id].T_world_cam = _orthonormal(C @ self.keyframes[kf_id].T_world_cam)
 
     def _has_depth(self, kf: Keyframe) -> bool:
         d = kf.feats.kp_depth
@@ -178,16 +208,19 @@ class Tracker:
         out[m[:, 1]] = z
         return out
 
-    def _triangulated_depth(self, T: np.ndarray, kp_r: np.ndarray, kp_c: np.ndarray) -> np.ndarray:
+    def _triangulated_depth(self, T: np.ndarray, kp_r: np.ndarray, kp_c: np.ndarray,
+                            min_deg: Optional[float] = None) -> np.ndarray:
         """(N,) depth in the *current* camera of matches triangulated with ``T_cur_ref``; NaN where
-        the parallax is below ``min_triangulation_deg`` or either reprojection exceeds the PnP threshold."""
+        the parallax is below ``min_deg`` (default ``min_triangulation_deg``) or either reprojection
+        exceeds the PnP threshold."""
         c = self.cfg
+        min_deg = c.min_triangulation_deg if min_deg is None else float(min_deg)
         X = triangulate(T, kp_r, kp_c, self.K)
         good = np.isfinite(X).all(1)
         Xs = np.where(good[:, None], X, 1.0)
         Xc = transform(T, Xs)
         good &= (Xs[:, 2] > 0) & (Xc[:, 2] > 0) & (Xc[:, 2] < c.max_depth)
-        good &= parallax_deg(T, Xs) >= c.min_triangulation_deg
+        good &= parallax_deg(T, Xs) >= min_deg
         e_ref = np.linalg.norm(project(Xs, self.K) - kp_r, axis=1)
         e_cur = np.linalg.norm(project(Xc, self.K) - kp_c, axis=1)
         good &= (e_ref < c.pnp_max_error) & (e_cur < c.pnp_max_error)
@@ -199,10 +232,12 @@ class Tracker:
             e.update(n_inliers=int(est["n_inliers"]), rmse_px=float(est["rmse"]), depth_median=float(est["depth"]))
         self.new_edges.append(e)
 
-    def _extra_edges(self, kf: Keyframe) -> None:
-        """Covisibility edges from the new keyframe to a few earlier keyframes of its segment."""
+    def _extra_matches(self, kf: Keyframe) -> list[tuple[Keyframe, dict]]:
+        """Covisibility estimates from the new keyframe to a few earlier keyframes of its segment;
+        their inlier matches join the landmark tracks."""
         older = [k for k in self.keyframes.values() if k.segment == kf.segment and k.kf_id < kf.kf_id]
         older = sorted(older, key=lambda k: -k.kf_id)[1:1 + self.cfg.extra_edges]
+        out = []
         for old in older:
             if not self._has_depth(old):
                 continue
@@ -210,7 +245,24 @@ class Tracker:
             # both poses are known: one guided attempt, no unguided retry (it would only add cost)
             est = self._estimate(old, kf.feats, T_prior, fallback=False)
             if est is not None and est["method"] == "pnp":
-                self._emit_edge("odometry", old.kf_id, kf.kf_id, _inv(est["T"]), est)
+                self._next_landmark = associate(old, kf, est["matches"][est["inliers"]], self._next_landmark)
+                out.append((old, est))
+        return out
+
+    def _local_ba(self, kf: Keyframe) -> bool:
+        """Sliding-window bundle adjustment ending at the new keyframe; True when it ran."""
+        c = self.cfg.local_ba
+        if not c.enabled:
+            return False
+        seg = sorted((k for k in self.keyframes.values() if k.segment == kf.segment), key=lambda k: k.kf_id)
+        stats = refine_window(seg[-c.window:], self.K, c)
+        if stats is not None:
+            self.ba_stats.append(stats)
+            self._ba_window = [k.kf_id for k in seg[-c.window:]]
+            log.debug("keyframe %d: local BA over %d keyframes, %d points, %d observations (%d outliers), "
+                      "rmse %.2f -> %.2f px", kf.kf_id, len(self._ba_window), stats["points"], stats["observations"],
+                      stats["outliers"], stats["rmse_before"], stats["rmse_after"])
+        return stats is not None
 
     # ------------------------------------------------------------------ geometry
     def _estimate(self, ref: Keyframe, feats: FrameFeatures, T_prior: Optional[np.ndarray],
@@ -232,14 +284,15 @@ class Tracker:
                 prior_pix = project(transform(T_prior, backproject(ref.feats.keypoints, zz, self.K)), self.K)
             m = match(ref.feats.descriptors, feats.descriptors, ref.feats.kind, c.ratio, c.mutual,
                       prior_pix=prior_pix, radius=c.radius if guided else None, kp_b=feats.keypoints)
-            est = self._geometry(ref, feats, m, kd)
+            est = self._geometry(ref, feats, m, kd, T_prior)
             if est is not None and (best is None or est["n_inliers"] > best["n_inliers"]):
                 best = est
             if best is not None and best["n_inliers"] >= 2 * c.min_inliers:
                 break
         return best
 
-    def _geometry(self, ref: Keyframe, feats: FrameFeatures, m: np.ndarray, kd: np.ndarray) -> Optional[dict]:
+    def _geometry(self, ref: Keyframe, feats: FrameFeatures, m: np.ndarray, kd: np.ndarray,
+                  T_prior: Optional[np.ndarray] = None) -> Optional[dict]:
         c = self.cfg
         if len(m) < c.min_inliers:
             return None
@@ -258,7 +311,9 @@ class Tracker:
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
         if pnp is None and ess is None:
-            return None
+            ess = self._essential_prior_scale(kp_r, kp_c, T_prior)
+            if ess is None:
+                return None
         if pnp is not None and not (ess is not None and n_e > c.prefer_essential_ratio * n_p):
             T, inl, method = pnp[0], pnp[1], "pnp"
         else:
@@ -275,6 +330,23 @@ class Tracker:
         return {"T": T, "inliers": inl, "n_inliers": int(inl.sum()), "matches": m, "method": method,
                 "rmse": rmse, "depth": float(np.median(zi)) if len(zi) else 1.0,
                 "parallax": median_parallax(kp_r[inl], kp_c[inl])}
+
+    def _essential_prior_scale(self, kp_r: np.ndarray, kp_c: np.ndarray, T_prior: Optional[np.ndarray]
+                               ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """Essential matrix with the prior's step length: when too few matches have depth for PnP or
+        for the scale (a turn onto unmapped structure, mostly far points), rotation and direction
+        still come from the images, only the length from the motion model."""
+        c = self.cfg
+        step = float(np.linalg.norm(T_prior[:3, 3])) if T_prior is not None else 0.0
+        if not step > 0:
+            return None
+        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, 2 * c.min_inliers, c.seed)
+        if ess is None:
+            return None
+        T, inl = ess
+        T = T.copy()
+        T[:3, 3] *= step
+        return T, inl
 
     # ------------------------------------------------------------------ monocular initialisation
     def _try_init(self, feats: FrameFeatures) -> Optional[dict]:
@@ -371,7 +443,25 @@ class Tracker:
             est = self._estimate(self.ref, feats, T_prior)
         if est is None:
             return self._track_failed(index, image, feats, timestamp, T_prior)
+        self._densify(self.ref, feats, est)
         return self._track_with_ref(index, image, feats, timestamp, est["T"], est=est)
+
+    def _densify(self, ref: Keyframe, feats: FrameFeatures, est: dict) -> None:
+        """Monocular: give the reference's depth-less matched keypoints the depth the tracked pose
+        triangulates. A keyframe starts with depth only where it matched its predecessor; without
+        this the frames after it match ever fewer points with depth and PnP runs dry."""
+        kd = ref.feats.kp_depth
+        m = est["matches"]
+        if ref.feats.depth is not None or kd is None or not len(m):
+            return
+        need = m[~np.isfinite(kd[m[:, 0]])]
+        if not len(need):
+            return
+        # triangulate with the roles swapped: depths in the reference camera
+        z = self._triangulated_depth(_inv(est["T"]), feats.keypoints[need[:, 1]].astype(np.float64),
+                                     ref.feats.keypoints[need[:, 0]].astype(np.float64), self.cfg.densify_min_deg)
+        good = np.isfinite(z)
+        kd[need[good, 0]] = z[good]
 
     def _track_uninitialised(self, index, image, feats, timestamp, T_prior) -> TrackResult:
         init = self._try_init(feats)
@@ -440,8 +530,26 @@ class Tracker:
         if feats.depth is None and len(est["matches"]):
             feats.kp_depth = self._depth_for_new_keyframe(ref, feats, est)
         kf = self._add_keyframe(index, image, feats, T_world, timestamp)
-        self._baselines.append(float(np.linalg.norm(T_cur_ref[:3, 3])))
-        self._emit_edge("odometry", ref.kf_id, kf.kf_id, T_ref_cur, est)
-        self._extra_edges(kf)
+        self._join_tracks(ref, kf, est)
+        extra = self._extra_matches(kf)
+        adjusted = self._local_ba(kf)
+        self._baselines.append(float(np.linalg.norm((_inv(ref.T_world_cam) @ kf.T_world_cam)[:3, 3])))
+        # edges from the adjusted poses when the window was adjusted: they then agree with the depths
+        # the next frames are tracked on; otherwise the two-view estimates as measured
+        for old, e, T_measured in [(ref, est, T_ref_cur)] + [(o, x, _inv(x["T"])) for o, x in extra]:
+            T_old_kf = _inv(old.T_world_cam) @ kf.T_world_cam if adjusted else T_measured
+            self._emit_edge("odometry", old.kf_id, kf.kf_id, T_old_kf, e)
+        res.T_world_cam = kf.T_world_cam.copy()
         res.ref_kf, res.T_ref_cam, res.is_keyframe = kf.kf_id, np.eye(4), True
         return self._record(res, np.eye(4))
+
+    def _join_tracks(self, ref: Keyframe, kf: Keyframe, est: dict) -> None:
+        """Landmark tracks through the accepted matches: the model's inliers, and (monocular) every
+        match that triangulated consistently."""
+        m = est["matches"]
+        if not len(m):
+            return
+        keep = est["inliers"].copy()
+        if kf.feats.depth is None and kf.feats.kp_depth is not None:
+            keep |= np.isfinite(kf.feats.kp_depth[m[:, 1]])
+        self._next_landmark = associate(ref, kf, m[keep], self._next_landmark)

@@ -59,6 +59,8 @@ class Keyframe:
         K: (3, 3) float64 intrinsics at working resolution.
         timestamp: seconds.
         segment: tracking segment it belongs to (a new one starts after each tracking loss).
+        landmarks: (M,) int64 track id of each keypoint for the local bundle adjustment (-1: none),
+            or None before the tracker assigns them (slam.local_ba).
     """
 
     kf_id: int
@@ -70,6 +72,7 @@ class Keyframe:
     K: np.ndarray
     timestamp: float = 0.0
     segment: int = 0
+    landmarks: Optional[np.ndarray] = None
 
 
 @dataclass

@@ -44,6 +44,7 @@ tracker:
   init_max_frames: 30
   min_triangulation_deg: 0.5
   rescale_triangulation: false  # monocular: pin new triangulations to the reference's scale
+  densify_min_deg: 2.0       # monocular: tracked frames triangulate the keyframe's depth-less matches at this parallax
 
 keyframe:
   max_parallax_px: 80.0
@@ -51,6 +52,16 @@ keyframe:
   min_inliers: 35
   max_distance_ratio: 0.25
   max_frames: 20
+
+local_ba:                    # sliding-window bundle adjustment at each new keyframe (gtsam)
+  enabled: true
+  window: 8                  # keyframes adjusted together, the newest included ...
+  fixed: 4                   # ... the oldest this many held: they fix the gauge and the monocular scale
+  iterations: 10
+  sigma_px: 1.0
+  huber_px: 2.0
+  max_error_px: 4.0          # observations off by more afterwards leave their track
+  max_depth: 80.0
 
 backend:
   robust: cauchy

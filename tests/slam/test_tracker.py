@@ -66,3 +66,69 @@ def test_all_blank_never_crashes(kitti):
     _, imgs, K = kitti
     tr = _run(imgs[:4], K, blank=range(4))
     assert len(tr.results) == 4 and all(r.lost for r in tr.results) and not tr.keyframes
+
+
+def test_local_bundle_adjustment_runs_on_kitti(kitti):
+    """The window adjustment runs at keyframes, lowers the reprojection error, and leaves tracks."""
+    _, imgs, K = kitti
+    tr = _run(imgs, K)
+    assert len(tr.keyframes) >= 3 and tr.ba_stats
+    for s in tr.ba_stats:
+        assert s["rmse_after"] < s["rmse_before"] and s["rmse_after"] < 1.5
+        assert s["points"] >= 10 and s["outliers"] < 0.2 * s["observations"]
+    shared = [np.intersect1d(a.landmarks[a.landmarks >= 0], b.landmarks[b.landmarks >= 0]).size
+              for a, b in zip(list(tr.keyframes.values())[:-1], list(tr.keyframes.values())[1:])]
+    assert min(shared) >= 20  # consecutive keyframes share tracks
+
+
+def _two_view(n=300, seed=0):
+    """Points 8-30 m ahead seen from a reference camera and one 1.5 m further on, turned by 3 degrees."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 96], [0, 0, 1]])
+    X = np.c_[rng.uniform(-8, 8, n), rng.uniform(-2, 1.5, n), rng.uniform(8, 30, n)]
+    T_cur_ref = np.eye(4)
+    T_cur_ref[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(3.0), 0.0]))[0]
+    T_cur_ref[:3, 3] = -T_cur_ref[:3, :3] @ np.array([0.2, 0.0, 1.5])
+    def proj(T, P):
+        Pc = P @ T[:3, :3].T + T[:3, 3]
+        return (Pc[:, :2] / Pc[:, 2:]) * [K[0, 0], K[1, 1]] + K[:2, 2], Pc[:, 2]
+    kp_r, z_r = proj(np.eye(4), X)
+    kp_c, _ = proj(T_cur_ref, X)
+    return K, kp_r + rng.normal(0, 0.2, kp_r.shape), kp_c + rng.normal(0, 0.2, kp_c.shape), z_r, T_cur_ref
+
+
+def test_essential_with_the_prior_step_length():
+    """No depth to scale with: rotation and direction from the images, the length from the prior."""
+    K, kp_r, kp_c, _, T_true = _two_view()
+    tr = Tracker(K, (192, 640), TrackerConfig())
+    T_prior = np.eye(4)
+    T_prior[:3, 3] = [0.0, 0.0, -2.0]  # a constant-velocity guess: right length (2 m), rough direction
+    T, inl = tr._essential_prior_scale(kp_r, kp_c, T_prior)
+    assert inl.mean() > 0.9
+    np.testing.assert_allclose(np.linalg.norm(T[:3, 3]), 2.0, rtol=1e-9)
+    t_dir = T_true[:3, 3] / np.linalg.norm(T_true[:3, 3])
+    assert T[:3, 3] @ t_dir / 2.0 > 0.999
+    dR = T[:3, :3].T @ T_true[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
+    assert tr._essential_prior_scale(kp_r, kp_c, None) is None
+
+
+def test_densify_fills_depthless_keypoints_of_the_reference():
+    """Monocular: a tracked frame triangulates the reference's matched keypoints that had no depth."""
+    from slam.types import FrameFeatures, Keyframe
+
+    K, kp_r, kp_c, z_r, T_true = _two_view(seed=1)
+    n = len(kp_r)
+    depth = z_r.astype(np.float32).copy()
+    depth[n // 2:] = np.nan  # half the reference's keypoints unknown
+    ref = Keyframe(0, 0, "s", np.eye(4), FrameFeatures(kp_r, np.zeros((n, 4), np.float32), kp_depth=depth),
+                   np.zeros((192, 640, 3), np.uint8), K)
+    cur = FrameFeatures(kp_c, np.zeros((n, 4), np.float32))
+    tr = Tracker(K, (192, 640), TrackerConfig(densify_min_deg=1.0))
+    est = {"T": T_true, "matches": np.c_[np.arange(n), np.arange(n)]}
+    tr._densify(ref, cur, est)
+    filled = np.isfinite(ref.feats.kp_depth[n // 2:])
+    assert filled.mean() > 0.5  # those with parallax >= 1 degree
+    rel = np.abs(ref.feats.kp_depth[n // 2:][filled] / z_r[n // 2:][filled] - 1)
+    assert np.median(rel) < 0.02 and rel.max() < 0.15
+    np.testing.assert_array_equal(ref.feats.kp_depth[:n // 2], depth[:n // 2])  # known depths untouched

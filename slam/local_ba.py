@@ -1,0 +1,214 @@
+"""Local bundle adjustment over a sliding window of keyframes (gtsam), and the landmark tracks it needs.
+
+Why: a keyframe's keypoint depths carry the scale from one keyframe to the next. Chained two-view
+estimates let every step's scale error compound (the synthetic loop came out ~40 % short with SIFT);
+optimising the last few keyframes and the points they share against all their observations pins
+the scale of the newest keyframe to several earlier ones instead of one.
+
+Landmarks are integer ids per keypoint (``Keyframe.landmarks``, -1 = none), joined along the
+matches the tracker accepted. Points are not stored: each adjustment starts them from the
+depth of the first window keyframe that sees them, so they always agree with the current poses.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import gtsam
+import numpy as np
+
+from .geometry_est import backproject, project, transform
+from .types import Keyframe
+
+
+@dataclass
+class LocalBAConfig:
+    """Sliding-window bundle adjustment (configs/slam/default.yaml, section ``local_ba``)."""
+
+    enabled: bool = True
+    window: int = 8              # keyframes adjusted together, newest included ...
+    fixed: int = 4               # ... of which the oldest this many are held (gauge and scale)
+    iterations: int = 10
+    sigma_px: float = 1.0
+    huber_px: float = 2.0        # robust kernel threshold
+    max_error_px: float = 4.0    # an observation off by more after the adjustment leaves its track
+    max_depth: float = 80.0
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def ensure_landmarks(kf: Keyframe) -> np.ndarray:
+    """The keyframe's (M,) int64 landmark ids, created as all -1 when missing."""
+    if kf.landmarks is None or len(kf.landmarks) != len(kf.feats):
+        kf.landmarks = np.full(len(kf.feats), -1, np.int64)
+    return kf.landmarks
+
+
+def associate(a: Keyframe, b: Keyframe, pairs: np.ndarray, next_id: int) -> int:
+    """Join the tracks of matched keypoints ``pairs`` (K, 2) = (index in a, index in b).
+
+    A match extends a's track into b (or b's into a); a match where neither has one starts a new
+    track. Matches that would give a keyframe the same landmark twice, or join two different
+    tracks, are left out. Returns the next free landmark id.
+    """
+    la, lb = ensure_landmarks(a), ensure_landmarks(b)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if not len(pairs):
+        return next_id
+    ia, ib = pairs[:, 0], pairs[:, 1]
+    ta, tb = la[ia], lb[ib]
+    new = (ta < 0) & (tb < 0)
+    ids = np.arange(next_id, next_id + int(new.sum()))
+    la[ia[new]] = ids
+    lb[ib[new]] = ids
+    to_b = (ta >= 0) & (tb < 0) & ~np.isin(ta, lb)
+    lb[ib[to_b]] = ta[to_b]
+    to_a = (tb >= 0) & (ta < 0) & ~np.isin(tb, la)
+    la[ia[to_a]] = tb[to_a]
+    return next_id + int(new.sum())
+
+
+def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
+                  points: np.ndarray, n_fixed: int, cfg: LocalBAConfig) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt over camera poses and points with Huber-robust reprojection factors.
+
+    Args:
+        poses: C poses ``T_world_cam`` (4, 4); the first ``n_fixed`` are held.
+        K: (3, 3) intrinsics shared by all cameras.
+        cam, pt: (N,) camera and point index of each observation.
+        uv: (N, 2) observed pixels.
+        points: (P, 3) initial world points.
+        n_fixed: poses held fixed (>= 1; two fix the scale of a monocular window).
+
+    Returns:
+        (adjusted poses, (P, 3) adjusted points, (N,) reprojection error in px after adjustment;
+        inf where the point ends up behind the camera).
+    """
+    if n_fixed < 1:
+        raise ValueError(f"bundle_adjust: n_fixed must be >= 1 (the gauge), got {n_fixed}")
+    cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
+    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px / cfg.sigma_px),
+                                           gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px))
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    X = lambda i: gtsam.symbol("x", i)  # noqa: E731
+    L = lambda j: gtsam.symbol("l", j)  # noqa: E731
+    for i, T in enumerate(poses):
+        values.insert(X(i), gtsam.Pose3(np.asarray(T, np.float64)))
+        if i < n_fixed:
+            graph.add(gtsam.NonlinearEqualityPose3(X(i), gtsam.Pose3(np.asarray(T, np.float64))))
+    for j, p in enumerate(np.asarray(points, np.float64)):
+        values.insert(L(j), p)
+    for c, j, m in zip(cam.tolist(), pt.tolist(), np.asarray(uv, np.float64)):
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(cfg.iterations))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    out_poses = [result.atPose3(X(i)).matrix() for i in range(len(poses))]
+    out_pts = np.array([result.atPoint3(L(j)) for j in range(len(points))], np.float64).reshape(-1, 3)
+    return out_poses, out_pts, reprojection_errors(out_poses, K, cam, pt, uv, out_pts)
+
+
+def reprojection_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
+                        points: np.ndarray) -> np.ndarray:
+    """(N,) pixel error of each observation; inf where the point is behind its camera."""
+    T_cw = np.stack([_inv(np.asarray(T, np.float64)) for T in poses])  # (C, 4, 4)
+    Xc = np.einsum("nij,nj->ni", T_cw[cam, :3, :3], points[pt]) + T_cw[cam, :3, 3]
+    err = np.full(len(cam), np.inf)
+    front = Xc[:, 2] > 1e-9
+    err[front] = np.linalg.norm(project(Xc[front], K) - uv[front], axis=1)
+    return err
+
+
+def _observations(window: list[Keyframe]) -> Optional[tuple[np.ndarray, ...]]:
+    """(cam, keypoint index, landmark index, landmark ids) of tracks seen by >= 2 window keyframes."""
+    cams, kps, lms = [], [], []
+    for c, kf in enumerate(window):
+        lm = ensure_landmarks(kf)
+        idx = np.flatnonzero(lm >= 0)
+        cams.append(np.full(len(idx), c, np.int64))
+        kps.append(idx)
+        lms.append(lm[idx])
+    cam, kp, lm = np.concatenate(cams), np.concatenate(kps), np.concatenate(lms)
+    ids, inverse, counts = np.unique(lm, return_inverse=True, return_counts=True)
+    keep = counts[inverse] >= 2
+    if not keep.any():
+        return None
+    return cam[keep], kp[keep], lm[keep]
+
+
+def _initial_points(window: list[Keyframe], K: np.ndarray, cam: np.ndarray, kp: np.ndarray, lm: np.ndarray,
+                    max_depth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Landmark ids with a start position (from the earliest window keyframe with a usable depth),
+    their (P, 3) world points, and the (N,) point index of each observation (-1: no start)."""
+    order = np.lexsort((cam, lm))  # by landmark, then earliest camera
+    starts = {}
+    for o in order:
+        key = int(lm[o])
+        if key in starts:
+            continue
+        kf = window[cam[o]]
+        z = kf.feats.kp_depth[kp[o]] if kf.feats.kp_depth is not None else np.nan
+        if np.isfinite(z) and 0 < z < max_depth:
+            starts[key] = (int(cam[o]), int(kp[o]), float(z))
+    ids = np.array(sorted(starts), np.int64)
+    pts = np.zeros((len(ids), 3))
+    for n, key in enumerate(ids.tolist()):
+        c, k, z = starts[key]
+        kf = window[c]
+        Xc = backproject(kf.feats.keypoints[k:k + 1].astype(np.float64), np.array([z]), K)
+        pts[n] = transform(np.asarray(kf.T_world_cam, np.float64), Xc)[0]
+    pos = np.searchsorted(ids, lm)
+    pidx = np.where((pos < len(ids)) & (ids[np.minimum(pos, len(ids) - 1)] == lm), pos, -1) if len(ids) else \
+        np.full(len(lm), -1)
+    return ids, pts, pidx
+
+
+def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> Optional[dict]:
+    """Adjust the newest keyframes of ``window`` (oldest first) and the tracks they share.
+
+    Writes back the adjusted ``T_world_cam`` of the free keyframes, the depth of every inlier
+    observation into ``feats.kp_depth``, and drops outlier observations from their tracks.
+    Returns statistics (``observations``, ``points``, ``rmse_before``, ``rmse_after``, ``outliers``)
+    or None when the window is too small or shares no tracks.
+    """
+    n_fixed = min(cfg.fixed, len(window) - 1)
+    if n_fixed < min(cfg.fixed, 2):  # one held pose leaves the scale free: wait for a third keyframe
+        return None
+    obs = _observations(window)
+    if obs is None:
+        return None
+    cam, kp, lm = obs
+    _, pts, pidx = _initial_points(window, K, cam, kp, lm, cfg.max_depth)
+    ok = pidx >= 0
+    cam, kp, pidx = cam[ok], kp[ok], pidx[ok]
+    free = cam >= n_fixed
+    if len(pts) < 10 or free.sum() < 10:
+        return None
+    uv = np.stack([window[c].feats.keypoints[k] for c, k in zip(cam.tolist(), kp.tolist())]).astype(np.float64)
+    poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in window]
+    before = reprojection_errors(poses0, K, cam, pidx, uv, pts)
+    poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
+    for kf, T in zip(window[n_fixed:], poses[n_fixed:]):
+        kf.T_world_cam = T
+    inlier = err < cfg.max_error_px
+    for c in range(len(window)):
+        kf, sel = window[c], cam == c
+        T_cw = _inv(poses[c])
+        z = transform(T_cw, pts_ba[pidx[sel]])[:, 2]
+        good = inlier[sel] & (z > 0) & (z < cfg.max_depth)
+        if kf.feats.kp_depth is None:
+            kf.feats.kp_depth = np.full(len(kf.feats), np.nan, np.float32)
+        kf.feats.kp_depth[kp[sel][good]] = z[good]
+        bad = kp[sel][~inlier[sel]]
+        ensure_landmarks(kf)[bad] = -1
+        if c >= n_fixed and kf.feats.depth is None:  # a triangulated depth its track disowns
+            kf.feats.kp_depth[bad] = np.nan
+    fin = np.isfinite(before)
+    return {"observations": int(len(cam)), "points": int(len(pts)), "outliers": int((~inlier).sum()),
+            "rmse_before": float(np.sqrt(np.mean(np.minimum(before[fin], 50.0) ** 2))) if fin.any() else float("inf"),
+            "rmse_after": float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else float("inf")}
