@@ -17,6 +17,23 @@ from pathlib import Path
 from . import run
 
 
+def _render(name: str, data_root: str | None) -> str:
+    from defeat.data.registry import open_sequence
+
+    return open_sequence(name, data_root).name
+
+
+def _render_both(data_root: str | None) -> None:
+    """Render (or find cached) the day and the night world at once: the renderer is mostly one
+    numpy thread, so on a cold cache two processes halve the wait (~110 s -> ~65 s on 2 cores)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        for f in [pool.submit(_render, name, data_root) for name in ("synthetic_day", "synthetic_night")]:
+            f.result()  # a DatasetError from a worker is raised here, naming the path
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m slam.demo", description=__doc__.split("\n")[0])
     p.add_argument("--out", default="runs/slam_demo", help="output folder (day/ and night/ inside)")
@@ -31,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         if value is not None:
             common += [flag, str(value)]
     t0 = time.perf_counter()
+    _render_both(args.data_root)
     print("== 1/2: synthetic_day (reference map) ==", flush=True)
     rc = run.main(["--sequence", "synthetic_day", "--out", str(out / "day"), *common])
     if rc:
