@@ -141,31 +141,33 @@ def _observations(window: list[Keyframe]) -> Optional[tuple[np.ndarray, ...]]:
     return cam[keep], kp[keep], lm[keep]
 
 
-def _initial_points(window: list[Keyframe], K: np.ndarray, cam: np.ndarray, kp: np.ndarray, lm: np.ndarray,
-                    max_depth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Landmark ids with a start position (from the earliest window keyframe with a usable depth),
-    their (P, 3) world points, and the (N,) point index of each observation (-1: no start)."""
-    order = np.lexsort((cam, lm))  # by landmark, then earliest camera
-    starts = {}
-    for o in order:
-        key = int(lm[o])
-        if key in starts:
-            continue
-        kf = window[cam[o]]
-        z = kf.feats.kp_depth[kp[o]] if kf.feats.kp_depth is not None else np.nan
-        if np.isfinite(z) and 0 < z < max_depth:
-            starts[key] = (int(cam[o]), int(kp[o]), float(z))
-    ids = np.array(sorted(starts), np.int64)
-    pts = np.zeros((len(ids), 3))
-    for n, key in enumerate(ids.tolist()):
-        c, k, z = starts[key]
-        kf = window[c]
-        Xc = backproject(kf.feats.keypoints[k:k + 1].astype(np.float64), np.array([z]), K)
-        pts[n] = transform(np.asarray(kf.T_world_cam, np.float64), Xc)[0]
+def _gather(window: list[Keyframe], cam: np.ndarray, kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixel and (N,) depth (NaN: unknown) of each observation, gathered per camera."""
+    uv, z = np.zeros((len(cam), 2)), np.full(len(cam), np.nan)
+    for c, kf in enumerate(window):
+        sel = cam == c
+        uv[sel] = kf.feats.keypoints[kp[sel]]
+        if kf.feats.kp_depth is not None:
+            z[sel] = kf.feats.kp_depth[kp[sel]]
+    return uv, z
+
+
+def _initial_points(window: list[Keyframe], K: np.ndarray, cam: np.ndarray, lm: np.ndarray, uv: np.ndarray,
+                    z: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3) world start points of the landmarks that have one (backprojected from the earliest window
+    keyframe with a usable depth) and the (N,) point index of each observation (-1: no start)."""
+    usable = np.flatnonzero(np.isfinite(z) & (z > 0) & (z < max_depth))
+    order = usable[np.lexsort((cam[usable], lm[usable]))]  # by landmark, then earliest camera
+    ids, first = np.unique(lm[order], return_index=True)
+    o = order[first]
+    pts = np.zeros((len(o), 3))
+    for c, kf in enumerate(window):
+        sel = cam[o] == c
+        if sel.any():
+            pts[sel] = transform(np.asarray(kf.T_world_cam, np.float64), backproject(uv[o[sel]], z[o[sel]], K))
     pos = np.searchsorted(ids, lm)
-    pidx = np.where((pos < len(ids)) & (ids[np.minimum(pos, len(ids) - 1)] == lm), pos, -1) if len(ids) else \
-        np.full(len(lm), -1)
-    return ids, pts, pidx
+    hit = (pos < len(ids)) & (ids[np.minimum(pos, max(len(ids) - 1, 0))] == lm) if len(ids) else np.zeros(len(lm), bool)
+    return pts, np.where(hit, pos, -1)
 
 
 def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> Optional[dict]:
@@ -183,13 +185,13 @@ def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> 
     if obs is None:
         return None
     cam, kp, lm = obs
-    _, pts, pidx = _initial_points(window, K, cam, kp, lm, cfg.max_depth)
+    uv, z = _gather(window, cam, kp)
+    pts, pidx = _initial_points(window, K, cam, lm, uv, z, cfg.max_depth)
     ok = pidx >= 0
-    cam, kp, pidx = cam[ok], kp[ok], pidx[ok]
+    cam, kp, pidx, uv = cam[ok], kp[ok], pidx[ok], uv[ok]
     free = cam >= n_fixed
     if len(pts) < 10 or free.sum() < 10:
         return None
-    uv = np.stack([window[c].feats.keypoints[k] for c, k in zip(cam.tolist(), kp.tolist())]).astype(np.float64)
     poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in window]
     before = reprojection_errors(poses0, K, cam, pidx, uv, pts)
     poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
