@@ -161,8 +161,13 @@ class Tracker:
 
     def _record(self, res: TrackResult, T_ref_cur: np.ndarray) -> TrackResult:
         if self._last is not None and self.results:
-            prev_world = self.results[-1].T_world_cam
-            self._velocity = _inv(prev_world) @ res.T_world_cam
+            # both poses through their keyframes' *current* poses: the pose graph may have moved the
+            # keyframes since the previous frame was tracked, and that jump is not motion
+            prev = self.results[-1]
+            kf_prev, kf_cur = self.keyframes.get(prev.ref_kf), self.keyframes.get(res.ref_kf)
+            prev_world = kf_prev.T_world_cam @ prev.T_ref_cam if kf_prev is not None else prev.T_world_cam
+            cur_world = kf_cur.T_world_cam @ res.T_ref_cam if kf_cur is not None else res.T_world_cam
+            self._velocity = _inv(prev_world) @ cur_world
         self._last = (res.ref_kf, T_ref_cur) if not res.is_keyframe else (res.ref_kf, np.eye(4))
         self.results.append(res)
         return res

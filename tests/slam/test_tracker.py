@@ -132,3 +132,20 @@ def test_densify_fills_depthless_keypoints_of_the_reference():
     rel = np.abs(ref.feats.kp_depth[n // 2:][filled] / z_r[n // 2:][filled] - 1)
     assert np.median(rel) < 0.02 and rel.max() < 0.15
     np.testing.assert_array_equal(ref.feats.kp_depth[:n // 2], depth[:n // 2])  # known depths untouched
+
+
+def test_motion_model_ignores_pose_graph_corrections(kitti):
+    """Moving the keyframes (as a loop closure does) must not read as camera motion in the next frame."""
+    _, imgs, K = kitti
+    tr = _run(imgs[:8], K)
+    v_before = tr._velocity.copy()
+    shift = np.eye(4)
+    shift[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.3, 0.0]))[0]
+    shift[:3, 3] = [5.0, 0.0, -3.0]
+    tr.set_keyframe_poses({k: shift @ kf.T_world_cam for k, kf in tr.keyframes.items()})
+    src = ClassicalSource("orb", n_features=1000)
+    img = imgs[8]
+    tr.track(8, (img * 255).astype(np.uint8), src.extract([img])[0], 8.0)
+    step = np.linalg.norm(tr._velocity[:3, 3])
+    assert step < 3 * max(np.linalg.norm(v_before[:3, 3]), 1e-3)  # one frame's motion, not the 5.8 m shift
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(tr._velocity[:3, :3])[0])) < 2.0
