@@ -21,6 +21,8 @@ from typing import Iterable, Optional
 import gtsam
 import numpy as np
 
+from .geometry_est import nearest_rotation
+
 # Sigmas of a fixed keyframe's prior: small enough to pin it, large enough to keep the system well conditioned.
 FIXED_SIGMAS = np.full(6, 1e-5)
 # Floor of every edge sigma: a thousand PnP inliers at 0.3 px give ~3e-5 rad; much smaller sigmas next to
@@ -42,9 +44,8 @@ def _check_pose(T: np.ndarray, what: str) -> gtsam.Pose3:
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
         raise ValueError(f"{what}: rotation block is not a rotation (R^T R != I or det < 0)")
     # poses read from text files carry rounding: project onto SO(3) so gtsam gets an exact rotation
-    u, _, vt = np.linalg.svd(R)
     T = T.copy()
-    T[:3, :3] = u @ vt
+    T[:3, :3] = nearest_rotation(R)
     return gtsam.Pose3(T)
 
 

@@ -53,6 +53,20 @@ def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:
     return sample_map(d, kp)
 
 
+def inv_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform, exact: rotation transposed, no general matrix inverse."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation matrix nearest to (3, 3) ``R`` in the Frobenius norm (SVD, determinant kept +1)."""
+    U, _, Vt = np.linalg.svd(R)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
 def backproject(kp: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(N, 2) pixels with (N,) depths -> (N, 3) camera points (z = depth)."""
     rays = (np.c_[kp.astype(np.float64), np.ones(len(kp))]) @ np.linalg.inv(K).T

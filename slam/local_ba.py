@@ -17,7 +17,7 @@ from typing import Optional
 import gtsam
 import numpy as np
 
-from .geometry_est import backproject, project, transform
+from .geometry_est import backproject, inv_pose, project, transform
 from .types import Keyframe
 
 
@@ -33,13 +33,6 @@ class LocalBAConfig:
     huber_px: float = 2.0        # robust kernel threshold
     max_error_px: float = 4.0    # an observation off by more after the adjustment leaves its track
     max_depth: float = 80.0
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def ensure_landmarks(kf: Keyframe) -> np.ndarray:
@@ -116,7 +109,7 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
 def reprojection_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                         points: np.ndarray) -> np.ndarray:
     """(N,) pixel error of each observation; inf where the point is behind its camera."""
-    T_cw = np.stack([_inv(np.asarray(T, np.float64)) for T in poses])  # (C, 4, 4)
+    T_cw = np.stack([inv_pose(np.asarray(T, np.float64)) for T in poses])  # (C, 4, 4)
     Xc = np.einsum("nij,nj->ni", T_cw[cam, :3, :3], points[pt]) + T_cw[cam, :3, 3]
     err = np.full(len(cam), np.inf)
     front = Xc[:, 2] > 1e-9
@@ -125,7 +118,7 @@ def reprojection_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray,
 
 
 def _observations(window: list[Keyframe]) -> Optional[tuple[np.ndarray, ...]]:
-    """(cam, keypoint index, landmark index, landmark ids) of tracks seen by >= 2 window keyframes."""
+    """(camera, keypoint index, landmark id) of each observation of a track seen by >= 2 window keyframes."""
     cams, kps, lms = [], [], []
     for c, kf in enumerate(window):
         lm = ensure_landmarks(kf)
@@ -134,7 +127,7 @@ def _observations(window: list[Keyframe]) -> Optional[tuple[np.ndarray, ...]]:
         kps.append(idx)
         lms.append(lm[idx])
     cam, kp, lm = np.concatenate(cams), np.concatenate(kps), np.concatenate(lms)
-    ids, inverse, counts = np.unique(lm, return_inverse=True, return_counts=True)
+    _, inverse, counts = np.unique(lm, return_inverse=True, return_counts=True)
     keep = counts[inverse] >= 2
     if not keep.any():
         return None
@@ -200,7 +193,7 @@ def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> 
     inlier = err < cfg.max_error_px
     for c in range(len(window)):
         kf, sel = window[c], cam == c
-        T_cw = _inv(poses[c])
+        T_cw = inv_pose(poses[c])
         z = transform(T_cw, pts_ba[pidx[sel]])[:, 2]
         good = inlier[sel] & (z > 0) & (z < cfg.max_depth)
         if kf.feats.kp_depth is None:

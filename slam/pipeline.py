@@ -217,11 +217,8 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     # the networks get every core; matching, RANSAC and the graph work on small matrices where a
     # second intra-op thread only adds synchronisation (10-50x slower matching on a busy machine)
     net_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with _threads(1):
         return _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads, progress, t0)
-    finally:
-        torch.set_num_threads(net_threads)
 
 
 def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads, progress, t0) -> RunResult:

@@ -24,8 +24,8 @@ from typing import Optional
 
 import numpy as np
 
-from .geometry_est import (backproject, parallax_deg, pose_essential, pose_pnp, project, reprojection_errors,
-                           transform, triangulate)
+from .geometry_est import (backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential, pose_pnp, project,
+                           reprojection_errors, transform, triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
 from .local_ba import LocalBAConfig, associate, refine_window
 from .matching import match
@@ -59,21 +59,6 @@ class TrackerConfig:
     seed: int = 0
     keyframe: KeyframeCriteria = field(default_factory=KeyframeCriteria)
     local_ba: LocalBAConfig = field(default_factory=LocalBAConfig)
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def _orthonormal(T: np.ndarray) -> np.ndarray:
-    """``T`` with its rotation block projected back onto SO(3) (repeated products drift off it)."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = T.copy()
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    return out
 
 
 class Tracker:
@@ -129,12 +114,14 @@ class Tracker:
         win = [k for k in self._ba_window if k in self.keyframes and k in poses]
         if win:
             anchor = self.keyframes[win[0]]
-            C = np.asarray(poses[win[0]], np.float64) @ _inv(anchor.T_world_cam)
+            C = np.asarray(poses[win[0]], np.float64) @ inv_pose(anchor.T_world_cam)
         for kf_id, T in poses.items():
             if kf_id in self.keyframes and kf_id not in win:
                 self.keyframes[kf_id].T_world_cam = np.asarray(T, np.float64)
-        for kf_id in win:
-            self.keyframes[kf_id].T_world_cam = _orthonormal(C @ self.keyframes[kf_id].T_world_cam)
+        for kf_id in win:  # repeated products drift off SO(3): project back
+            T = C @ self.keyframes[kf_id].T_world_cam
+            T[:3, :3] = nearest_rotation(T[:3, :3])
+            self.keyframes[kf_id].T_world_cam = T
 
     def _has_depth(self, kf: Keyframe) -> bool:
         d = kf.feats.kp_depth
@@ -146,8 +133,8 @@ class Tracker:
             return None
         ref_id, T_ref_prev = self._last
         if ref_id != self.ref.kf_id:
-            T_ref_prev = _inv(self.ref.T_world_cam) @ self.keyframes[ref_id].T_world_cam @ T_ref_prev
-        return _inv(T_ref_prev @ self._velocity)
+            T_ref_prev = inv_pose(self.ref.T_world_cam) @ self.keyframes[ref_id].T_world_cam @ T_ref_prev
+        return inv_pose(T_ref_prev @ self._velocity)
 
     def _prior(self, prior: Optional[tuple[int, np.ndarray]]) -> Optional[np.ndarray]:
         """``T_cur_ref`` from the given (kf_id, T_cur_kf) prior, composed onto the current reference."""
@@ -156,7 +143,7 @@ class Tracker:
         kf_id, T_cur_kf = prior
         if kf_id == self.ref.kf_id or kf_id not in self.keyframes:
             return np.asarray(T_cur_kf, np.float64)
-        T_kf_ref = _inv(self.keyframes[kf_id].T_world_cam) @ self.ref.T_world_cam
+        T_kf_ref = inv_pose(self.keyframes[kf_id].T_world_cam) @ self.ref.T_world_cam
         return np.asarray(T_cur_kf, np.float64) @ T_kf_ref
 
     def _record(self, res: TrackResult, T_ref_cur: np.ndarray) -> TrackResult:
@@ -167,7 +154,7 @@ class Tracker:
             kf_prev, kf_cur = self.keyframes.get(prev.ref_kf), self.keyframes.get(res.ref_kf)
             prev_world = kf_prev.T_world_cam @ prev.T_ref_cam if kf_prev is not None else prev.T_world_cam
             cur_world = kf_cur.T_world_cam @ res.T_ref_cam if kf_cur is not None else res.T_world_cam
-            self._velocity = _inv(prev_world) @ cur_world
+            self._velocity = inv_pose(prev_world) @ cur_world
         self._last = (res.ref_kf, T_ref_cur) if not res.is_keyframe else (res.ref_kf, np.eye(4))
         self.results.append(res)
         return res
@@ -198,7 +185,7 @@ class Tracker:
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         out = np.full(len(feats), np.nan, np.float32)
         zr = ref.feats.kp_depth[m[:, 0]] if ref.feats.kp_depth is not None else np.full(len(m), np.nan)
-        ok_r = np.isfinite(zr) & est["inliers"] if est["method"] == "pnp" else np.isfinite(zr) & est["inliers"]
+        ok_r = np.isfinite(zr) & est["inliers"]
         z_transfer = np.full(len(m), np.nan)
         if ok_r.any():
             z_transfer[ok_r] = transform(T, backproject(kp_r[ok_r], zr[ok_r].astype(np.float64), self.K))[:, 2]
@@ -246,7 +233,7 @@ class Tracker:
         for old in older:
             if not self._has_depth(old):
                 continue
-            T_prior = _inv(kf.T_world_cam) @ old.T_world_cam
+            T_prior = inv_pose(kf.T_world_cam) @ old.T_world_cam
             # both poses are known: one guided attempt, no unguided retry (it would only add cost)
             est = self._estimate(old, kf.feats, T_prior, fallback=False)
             if est is not None and est["method"] == "pnp":
@@ -374,7 +361,7 @@ class Tracker:
         T = T.copy()
         T[:3, 3] *= self._init_scale
         # depths in the reference camera: triangulate with the roles swapped
-        z_ref = self._triangulated_depth(_inv(T), kp_c[inl], kp_r[inl])
+        z_ref = self._triangulated_depth(inv_pose(T), kp_c[inl], kp_r[inl])
         good = np.isfinite(z_ref)
         if good.sum() < c.init_min_points:
             return None
@@ -392,7 +379,7 @@ class Tracker:
             est = self._estimate(ref, f, None)
             pos = next(k for k in range(len(self.results) - 1, -1, -1) if self.results[k].frame_index == idx)
             if est is not None:
-                T_ref_cur = _inv(est["T"])
+                T_ref_cur = inv_pose(est["T"])
                 self.results[pos] = TrackResult(idx, ref.T_world_cam @ T_ref_cur, ref.kf_id, T_ref_cur, est["method"],
                                                 len(est["matches"]), est["n_inliers"])
         return self._track_with_ref(index, image, feats, timestamp, init["T"], force_kf="initialised")
@@ -406,7 +393,7 @@ class Tracker:
             self.results.append(res)
             return res
         T_cur_ref = np.eye(4) if T is None else T
-        T_ref_cur = _inv(T_cur_ref)
+        T_ref_cur = inv_pose(T_cur_ref)
         res = TrackResult(index, self.ref.T_world_cam @ T_ref_cur, self.ref.kf_id, T_ref_cur, "skipped",
                           lost=True, reason=reason)
         return self._record(res, T_ref_cur)
@@ -463,7 +450,7 @@ class Tracker:
         if not len(need):
             return
         # triangulate with the roles swapped: depths in the reference camera
-        z = self._triangulated_depth(_inv(est["T"]), feats.keypoints[need[:, 1]].astype(np.float64),
+        z = self._triangulated_depth(inv_pose(est["T"]), feats.keypoints[need[:, 1]].astype(np.float64),
                                      ref.feats.keypoints[need[:, 0]].astype(np.float64), self.cfg.densify_min_deg)
         good = np.isfinite(z)
         kd[need[good, 0]] = z[good]
@@ -487,7 +474,7 @@ class Tracker:
         T_cur_ref = np.eye(4) if T_prior is None else T_prior
         if self._fails >= self.cfg.lost_after and len(feats) >= self.cfg.min_keypoints:
             return self._new_segment(index, image, feats, timestamp, T_cur_ref, f"lost for {self._fails} frames")
-        T_ref_cur = _inv(T_cur_ref)
+        T_ref_cur = inv_pose(T_cur_ref)
         res = TrackResult(index, self.ref.T_world_cam @ T_ref_cur, self.ref.kf_id, T_ref_cur, "prior", lost=True,
                           reason="geometry failed: pose from the prior")
         log.debug("frame %d: tracking failed, pose from the prior", index)
@@ -496,7 +483,7 @@ class Tracker:
     def _new_segment(self, index, image, feats, timestamp, T_cur_ref, reason) -> TrackResult:
         """Re-initialise: the current frame becomes a keyframe of a new segment, linked by the prior."""
         old = self.ref
-        T_ref_cur = _inv(T_cur_ref)
+        T_ref_cur = inv_pose(T_cur_ref)
         self.segment += 1
         self.n_reinit += 1
         self._fails = 0
@@ -513,7 +500,7 @@ class Tracker:
 
     def _track_with_ref(self, index, image, feats, timestamp, T_cur_ref, est=None, force_kf="") -> TrackResult:
         ref = self.ref
-        T_ref_cur = _inv(T_cur_ref)
+        T_ref_cur = inv_pose(T_cur_ref)
         T_world = ref.T_world_cam @ T_ref_cur
         self._fails = 0
         if est is None:  # from initialisation: measure the edge on the new depths
@@ -538,11 +525,11 @@ class Tracker:
         self._join_tracks(ref, kf, est)
         extra = self._extra_matches(kf)
         adjusted = self._local_ba(kf)
-        self._baselines.append(float(np.linalg.norm((_inv(ref.T_world_cam) @ kf.T_world_cam)[:3, 3])))
+        self._baselines.append(float(np.linalg.norm((inv_pose(ref.T_world_cam) @ kf.T_world_cam)[:3, 3])))
         # edges from the adjusted poses when the window was adjusted: they then agree with the depths
         # the next frames are tracked on; otherwise the two-view estimates as measured
-        for old, e, T_measured in [(ref, est, T_ref_cur)] + [(o, x, _inv(x["T"])) for o, x in extra]:
-            T_old_kf = _inv(old.T_world_cam) @ kf.T_world_cam if adjusted else T_measured
+        for old, e, T_measured in [(ref, est, T_ref_cur)] + [(o, x, inv_pose(x["T"])) for o, x in extra]:
+            T_old_kf = inv_pose(old.T_world_cam) @ kf.T_world_cam if adjusted else T_measured
             self._emit_edge("odometry", old.kf_id, kf.kf_id, T_old_kf, e)
         res.T_world_cam = kf.T_world_cam.copy()
         res.ref_kf, res.T_ref_cam, res.is_keyframe = kf.kf_id, np.eye(4), True

@@ -78,3 +78,21 @@ def test_too_few_points_returns_none():
     assert pose_essential(kp_ref, kp_cur, K, z, hw=HW) is None
     # all depth unknown
     assert pose_pnp(*_scene()[1:2], np.full(300, np.nan), _scene()[3], K, hw=HW) is None
+
+
+def test_inv_pose_and_nearest_rotation_against_numpy():
+    from scipy.spatial.transform import Rotation
+
+    from slam.geometry_est import inv_pose, nearest_rotation
+
+    rng = np.random.default_rng(3)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    T[:3, 3] = rng.normal(size=3) * 5
+    np.testing.assert_allclose(inv_pose(T), np.linalg.inv(T), atol=1e-12)
+    R = T[:3, :3]
+    np.testing.assert_allclose(nearest_rotation(R), R, atol=1e-12)  # a rotation is its own nearest
+    noisy = R + rng.normal(scale=1e-3, size=(3, 3))
+    P = nearest_rotation(noisy)
+    np.testing.assert_allclose(P.T @ P, np.eye(3), atol=1e-12)
+    assert np.linalg.det(P) > 0 and np.abs(P - R).max() < 5e-3
