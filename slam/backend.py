@@ -118,6 +118,7 @@ class PoseGraph:
         self._fixed: set[int] = set()
         self._has_prior = False
         self._counts = {"odometry": 0, "pose_prior": 0, "loop": 0, "cross_session": 0}
+        self._edges: list[tuple] = []                  # (kind, i, j, Pose3, sigmas) of every relative factor
 
     # ---------------------------------------------------------------- building
     def add_keyframe(self, kf_id: int, T_world_cam: np.ndarray, fixed: bool = False,
@@ -163,6 +164,7 @@ class PoseGraph:
         meas = _check_pose(T_i_j, f"PoseGraph.add_{kind}({i}, {j})")
         sig = _check_sigmas(sigmas, f"{kind} edge ({i}, {j})")
         self._counts[kind] += 1
+        self._edges.append((kind, int(i), int(j), meas, sig))
         if robust:
             closure = (int(i), int(j), meas, sig)
             self._closures.append(closure)
@@ -301,6 +303,16 @@ class PoseGraph:
         for kf_id in self._ids:
             vals.insert(_key(kf_id), gtsam.Pose3(np.asarray(poses[kf_id], dtype=np.float64)))
         return float(self._full_graph(self.robust).error(vals))
+
+    def relative_factors(self) -> list[tuple[str, int, int, np.ndarray, gtsam.noiseModel.Base]]:
+        """Every relative-pose factor as ``(kind, i, j, T_i_j (4, 4), noise model)``, closures under
+        the graph's robust kernel: the pose graph's constraints, for a solver that adds its own."""
+        out = []
+        for kind, i, j, meas, sig in self._edges:
+            base = gtsam.noiseModel.Diagonal.Sigmas(sig)
+            robust = kind in ("loop", "cross_session")
+            out.append((kind, i, j, meas.matrix(), _robust(base, self.robust, self.robust_param) if robust else base))
+        return out
 
     @property
     def keyframe_ids(self) -> list[int]:

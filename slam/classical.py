@@ -40,11 +40,17 @@ class FeatureSource:
 
 
 def _learned_depth(predictor, images: list[np.ndarray]) -> tuple[list[np.ndarray], Optional[list[np.ndarray]]]:
-    """Depth (h, w) and dense features (n, h, w) per image from one batched network call."""
+    """Depth (H, W) at the images' size and dense features (n, h, w) at the network's, per image,
+    from one batched network call. Depth is upsampled bilinearly when the images are larger than
+    the network input (keypoints and the map are then at image resolution); the descriptor map
+    stays coarse, :func:`slam.keypoints.sample_descriptors` samples it in the image's frame."""
     import torch
+    import torch.nn.functional as F
 
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous().float()
     depth, feats = predictor.depth_and_features(x)
+    if tuple(depth.shape[-2:]) != tuple(x.shape[-2:]):
+        depth = F.interpolate(depth, size=tuple(x.shape[-2:]), mode="bilinear", align_corners=False)
     depth = depth[:, 0].detach().cpu().numpy().astype(np.float32)
     dense = None if feats is None else list(feats.detach().cpu().numpy().astype(np.float32))
     return list(depth), dense

@@ -21,8 +21,29 @@ def _merge(base: dict, upd: dict, prefix: str = "") -> dict:
                 raise ValueError(f"config key {key!r} is a section; give {key}.SUBKEY=VALUE")
             out[k] = _merge(out[k], v, key + ".")
         else:
-            out[k] = v
+            out[k] = _checked(key, out[k], v)
     return out
+
+
+def _checked(key: str, default: Any, value: Any) -> Any:
+    """``value`` if it has the default's type (ints pass for floats; a null default takes anything).
+
+    Why: YAML reads ``1e9`` as a string and ``yes`` as a bool; such a value would otherwise fail
+    deep inside the tracker with a message that does not name the key.
+    """
+    if default is None or value is None:
+        return value
+    if isinstance(default, bool) or isinstance(value, bool):
+        ok = isinstance(default, bool) and isinstance(value, bool)
+    elif isinstance(default, (int, float)):
+        ok = isinstance(value, (int, float)) and (isinstance(default, float) or isinstance(value, int))
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        hint = " (YAML reads 1e9 as text: write 1.0e9)" if isinstance(value, str) and isinstance(default, (int, float)) else ""
+        raise ValueError(f"config key {key!r} expects type {type(default).__name__} (default {default!r}), "
+                         f"got {value!r} of type {type(value).__name__}{hint}")
+    return float(value) if isinstance(default, float) else value
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> dict:

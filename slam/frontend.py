@@ -51,7 +51,10 @@ class DeFeatSource(FeatureSource):
         out = []
         for img, depth, d in zip(images, depths, dense):
             kp = detect(img, d, method, **opts)
-            desc = sample_descriptors(d, kp)
+            if method == "saliency" and d.shape[1:] != img.shape[:2]:  # map pixels -> image pixels
+                kp = ((kp + 0.5) * np.array([img.shape[1] / d.shape[2], img.shape[0] / d.shape[1]]) - 0.5
+                      ).astype(np.float32)
+            desc = sample_descriptors(d, kp, size=img.shape[:2])
             out.append(FrameFeatures(keypoints=kp, descriptors=desc, kind="float", depth=depth, dense=d,
                                      kp_depth=sample_map(depth, kp).astype(np.float32)))
         return out

@@ -210,3 +210,11 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
     scale = float(np.median(z[inl][ok] / X[ok, 2]))
     T[:3, 3] *= scale
     return T, inl
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle in degrees of the (3, 3) rotation ``R`` (robust to rounding near 0 and 180 degrees)."""
+    R = np.asarray(R, np.float64)
+    # atan2 of the axis length and the trace is accurate at small angles, where arccos loses half the digits
+    s = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    return float(np.degrees(np.arctan2(s, (np.trace(R) - 1.0) / 2.0)))

@@ -138,17 +138,22 @@ def detect_saliency(dense: np.ndarray | torch.Tensor, n: int = 1000, nms_radius:
     return subpixel_refine(score, pts[keep]) if len(keep) else np.zeros((0, 2), np.float32)
 
 
-def sample_descriptors(dense: np.ndarray | torch.Tensor, kp: np.ndarray) -> np.ndarray:
+def sample_descriptors(dense: np.ndarray | torch.Tensor, kp: np.ndarray,
+                       size: Optional[tuple[int, int]] = None) -> np.ndarray:
     """Bilinear descriptors of a (n, h, w) map at (M, 2) sub-pixel positions, re-normalised.
 
-    Uses grid_sample(align_corners=False, padding_mode="border") with x = (2u + 1) / w - 1
-    (DESIGN.md pixel convention).
+    Uses grid_sample(align_corners=False, padding_mode="border") with x = (2u + 1) / W - 1
+    (DESIGN.md pixel convention), where (H, W) = ``size`` is the frame the keypoints are given in
+    (default: the map's own). Keypoints found on a full-resolution image thus take their
+    descriptors from a coarser network map without a resampling step.
 
     Returns:
         (M, n) float32 unit-norm.
     """
     d = torch.as_tensor(dense, dtype=torch.float32)
     n, h, w = d.shape
+    if size is not None:
+        h, w = int(size[0]), int(size[1])
     if len(kp) == 0:
         return np.zeros((0, n), np.float32)
     k = torch.as_tensor(np.asarray(kp, np.float32))

@@ -12,7 +12,7 @@ depth of the first window keyframe that sees them, so they always agree with the
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence, Union
 
 import gtsam
 import numpy as np
@@ -67,23 +67,28 @@ def associate(a: Keyframe, b: Keyframe, pairs: np.ndarray, next_id: int) -> int:
 
 
 def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
-                  points: np.ndarray, n_fixed: int, cfg: LocalBAConfig) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+                  points: np.ndarray, n_fixed: Union[int, np.ndarray], cfg: LocalBAConfig,
+                  between: Sequence[tuple] = ()) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """Levenberg-Marquardt over camera poses and points with Huber-robust reprojection factors.
 
     Args:
-        poses: C poses ``T_world_cam`` (4, 4); the first ``n_fixed`` are held.
+        poses: C poses ``T_world_cam`` (4, 4).
         K: (3, 3) intrinsics shared by all cameras.
         cam, pt: (N,) camera and point index of each observation.
         uv: (N, 2) observed pixels.
         points: (P, 3) initial world points.
-        n_fixed: poses held fixed (>= 1; two fix the scale of a monocular window).
+        n_fixed: the number of leading poses held (>= 1; two fix the scale of a monocular
+            window), or a (C,) bool mask of the held poses (at least one).
+        between: extra relative-pose factors ``(i, j, T_i_j (4, 4), gtsam noise model)`` between
+            cameras i and j, ``T_i_j = inv(T_world_i) @ T_world_j`` (pose-graph edges).
 
     Returns:
         (adjusted poses, (P, 3) adjusted points, (N,) reprojection error in px after adjustment;
         inf where the point ends up behind the camera).
     """
-    if n_fixed < 1:
-        raise ValueError(f"bundle_adjust: n_fixed must be >= 1 (the gauge), got {n_fixed}")
+    held = np.arange(len(poses)) < n_fixed if np.ndim(n_fixed) == 0 else np.asarray(n_fixed, bool)
+    if held.shape != (len(poses),) or not held.any():
+        raise ValueError(f"bundle_adjust: n_fixed must hold at least one of the {len(poses)} poses (the gauge), got {n_fixed}")
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px / cfg.sigma_px),
                                            gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px))
@@ -92,21 +97,23 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
     L = lambda j: gtsam.symbol("l", j)  # noqa: E731
     for i, T in enumerate(poses):
         values.insert(X(i), gtsam.Pose3(np.asarray(T, np.float64)))
-        if i < n_fixed:
+        if held[i]:
             graph.add(gtsam.NonlinearEqualityPose3(X(i), gtsam.Pose3(np.asarray(T, np.float64))))
     for j, p in enumerate(np.asarray(points, np.float64)):
         values.insert(L(j), p)
     for c, j, m in zip(cam.tolist(), pt.tolist(), np.asarray(uv, np.float64)):
         graph.add(gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal))
+    for i, j, T_ij, model in between:
+        graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(np.asarray(T_ij, np.float64)), model))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(cfg.iterations))
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     out_poses = [result.atPose3(X(i)).matrix() for i in range(len(poses))]
     out_pts = np.array([result.atPoint3(L(j)) for j in range(len(points))], np.float64).reshape(-1, 3)
-    return out_poses, out_pts, reprojection_errors(out_poses, K, cam, pt, uv, out_pts)
+    return out_poses, out_pts, observation_errors(out_poses, K, cam, pt, uv, out_pts)
 
 
-def reprojection_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
+def observation_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                         points: np.ndarray) -> np.ndarray:
     """(N,) pixel error of each observation; inf where the point is behind its camera."""
     T_cw = np.stack([inv_pose(np.asarray(T, np.float64)) for T in poses])  # (C, 4, 4)
@@ -174,36 +181,61 @@ def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> 
     n_fixed = min(cfg.fixed, len(window) - 1)
     if n_fixed < min(cfg.fixed, 2):  # one held pose leaves the scale free: wait for a third keyframe
         return None
-    obs = _observations(window)
-    if obs is None:
+    tracks = gather_tracks(window, K, cfg.max_depth)
+    if tracks is None:
         return None
-    cam, kp, lm = obs
-    uv, z = _gather(window, cam, kp)
-    pts, pidx = _initial_points(window, K, cam, lm, uv, z, cfg.max_depth)
-    ok = pidx >= 0
-    cam, kp, pidx, uv = cam[ok], kp[ok], pidx[ok], uv[ok]
+    cam, kp, pidx, uv, pts = tracks
     free = cam >= n_fixed
     if len(pts) < 10 or free.sum() < 10:
         return None
     poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in window]
-    before = reprojection_errors(poses0, K, cam, pidx, uv, pts)
+    before = observation_errors(poses0, K, cam, pidx, uv, pts)
     poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
-    for kf, T in zip(window[n_fixed:], poses[n_fixed:]):
-        kf.T_world_cam = T
+    held = np.arange(len(window)) < n_fixed
+    write_back(window, held, poses, cam, kp, pidx, pts_ba, err, cfg)
+    return summarise(before, err, len(pts), cfg)
+
+
+def gather_tracks(keyframes: list[Keyframe], K: np.ndarray, max_depth: float) -> Optional[tuple[np.ndarray, ...]]:
+    """Observations of the tracks ``keyframes`` share, with start points from the keyframes' depth.
+
+    Returns (cam, kp, point index, uv) per observation and the (P, 3) start points, or None when no
+    track is seen twice. Observations of tracks without a usable depth anywhere are left out.
+    """
+    obs = _observations(keyframes)
+    if obs is None:
+        return None
+    cam, kp, lm = obs
+    uv, z = _gather(keyframes, cam, kp)
+    pts, pidx = _initial_points(keyframes, K, cam, lm, uv, z, max_depth)
+    ok = pidx >= 0
+    return cam[ok], kp[ok], pidx[ok], uv[ok], pts
+
+
+def write_back(keyframes: list[Keyframe], held: np.ndarray, poses: list[np.ndarray], cam: np.ndarray,
+               kp: np.ndarray, pidx: np.ndarray, pts: np.ndarray, err: np.ndarray, cfg: LocalBAConfig) -> None:
+    """Adopt an adjustment: free poses, the depth of every inlier observation, outliers leave their track."""
+    for kf, T, h in zip(keyframes, poses, held):
+        if not h:
+            kf.T_world_cam = T
     inlier = err < cfg.max_error_px
-    for c in range(len(window)):
-        kf, sel = window[c], cam == c
-        T_cw = inv_pose(poses[c])
-        z = transform(T_cw, pts_ba[pidx[sel]])[:, 2]
+    for c, kf in enumerate(keyframes):
+        sel = cam == c
+        z = transform(inv_pose(poses[c]), pts[pidx[sel]])[:, 2]
         good = inlier[sel] & (z > 0) & (z < cfg.max_depth)
         if kf.feats.kp_depth is None:
             kf.feats.kp_depth = np.full(len(kf.feats), np.nan, np.float32)
         kf.feats.kp_depth[kp[sel][good]] = z[good]
         bad = kp[sel][~inlier[sel]]
         ensure_landmarks(kf)[bad] = -1
-        if c >= n_fixed and kf.feats.depth is None:  # a triangulated depth its track disowns
+        if not held[c] and kf.feats.depth is None:  # a triangulated depth its track disowns
             kf.feats.kp_depth[bad] = np.nan
+
+
+def summarise(before: np.ndarray, err: np.ndarray, n_points: int, cfg: LocalBAConfig) -> dict:
+    """Statistics of an adjustment from the (N,) errors before and after it."""
+    inlier = err < cfg.max_error_px
     fin = np.isfinite(before)
-    return {"observations": int(len(cam)), "points": int(len(pts)), "outliers": int((~inlier).sum()),
+    return {"observations": int(len(err)), "points": int(n_points), "outliers": int((~inlier).sum()),
             "rmse_before": float(np.sqrt(np.mean(np.minimum(before[fin], 50.0) ** 2))) if fin.any() else float("inf"),
             "rmse_after": float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else float("inf")}

@@ -19,6 +19,7 @@ from defeat.data.sequence import Sequence, scale_intrinsics
 from . import backend as be
 from . import place as pl
 from .classical import FeatureSource
+from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .matching import match
@@ -278,7 +279,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     except RuntimeError as e:
         log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
         after = before
-    live_after = {k: v for k, v in after.items() if k in tracker.keyframes}
+    live_after = _global_adjust(tracker, bk, cfg, K, after)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, [(r.ref_kf, r.T_ref_cam) for r in tracker.results]))
     seconds = time.perf_counter() - t0
     for k, kf in tracker.keyframes.items():
@@ -290,6 +291,29 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=bk.graph.n_cross_session,
         n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw, K=K, relocalised=relocalised,
         frame_seconds=frame_seconds, keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe])
+
+
+def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, after: dict) -> dict[int, np.ndarray]:
+    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``;
+    returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails)."""
+    live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
+    saved = [(None if kf.feats.kp_depth is None else kf.feats.kp_depth.copy(),
+              None if kf.landmarks is None else kf.landmarks.copy()) for kf in live]
+    for kf in live:
+        kf.T_world_cam = after[kf.kf_id]
+    anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
+    try:
+        stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, GlobalBAConfig(**cfg["global_ba"]),
+                           LocalBAConfig(**cfg["local_ba"]))
+    except RuntimeError as e:  # gtsam: an indeterminate system; the pose-graph solution stands
+        log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
+        for kf, (z, lm) in zip(live, saved):
+            kf.T_world_cam, kf.feats.kp_depth, kf.landmarks = after[kf.kf_id], z, lm
+        stats = None
+    if stats is not None:
+        log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
+                 len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
+    return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}
 
 
 class _threads:

@@ -25,7 +25,7 @@ from typing import Optional
 import numpy as np
 
 from .geometry_est import (backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential, pose_pnp, project,
-                           reprojection_errors, transform, triangulate)
+                           reprojection_errors, rotation_angle_deg, transform, triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
 from .local_ba import LocalBAConfig, associate, refine_window
 from .matching import match
@@ -56,6 +56,7 @@ class TrackerConfig:
     min_triangulation_deg: float = 0.5
     rescale_triangulation: bool = False
     densify_min_deg: float = 2.0
+    max_rotation_change_deg: float = 10.0
     seed: int = 0
     keyframe: KeyframeCriteria = field(default_factory=KeyframeCriteria)
     local_ba: LocalBAConfig = field(default_factory=LocalBAConfig)
@@ -292,18 +293,20 @@ class Tracker:
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         z = kd[m[:, 0]].astype(np.float64)
         z = np.where(z < c.max_depth, z, np.nan)
-        pnp = pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, c.seed, c.max_depth)
+        pnp = self._plausible(pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, c.seed,
+                                       c.max_depth), T_prior, "pnp")
         n_p = int(pnp[1].sum()) if pnp is not None else 0
         # the essential matrix wins only with prefer_essential_ratio times PnP's inliers among the
         # matches with depth; when there are not that many such matches it cannot win: skip it
         ess = None
         if pnp is None or c.prefer_essential_ratio * n_p < int(np.isfinite(z).sum()):
-            ess = pose_essential(kp_r, kp_c, self.K, z, c.essential_max_error, self.hw, c.min_inliers, c.seed)
+            ess = self._plausible(pose_essential(kp_r, kp_c, self.K, z, c.essential_max_error, self.hw, c.min_inliers,
+                                                 c.seed), T_prior, "essential")
         # compare on the matches PnP could use (those with depth): the essential matrix also
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
         if pnp is None and ess is None:
-            ess = self._essential_prior_scale(kp_r, kp_c, T_prior)
+            ess = self._plausible(self._essential_prior_scale(kp_r, kp_c, T_prior), T_prior, "essential")
             if ess is None:
                 return None
         if pnp is not None and not (ess is not None and n_e > c.prefer_essential_ratio * n_p):
@@ -322,6 +325,22 @@ class Tracker:
         return {"T": T, "inliers": inl, "n_inliers": int(inl.sum()), "matches": m, "method": method,
                 "rmse": rmse, "depth": float(np.median(zi)) if len(zi) else 1.0,
                 "parallax": median_parallax(kp_r[inl], kp_c[inl])}
+
+    def _plausible(self, est: Optional[tuple], T_prior: Optional[np.ndarray], what: str) -> Optional[tuple]:
+        """``est`` = (T_cur_ref, inliers, ...) unless its rotation is ``max_rotation_change_deg`` from the prior's.
+
+        A vehicle does not turn 10 degrees more than predicted between two frames; an essential
+        matrix on a near-degenerate scene does, and as a keyframe such a pose spoils the map (on
+        the synthetic loop: 20 degrees in one frame). A translation gate was tried and dropped: the
+        monocular step length varies too much with the depth it rests on (night SIFT ATE 10.8 -> 21 m).
+        """
+        if est is None or T_prior is None:
+            return est
+        rot = rotation_angle_deg(T_prior[:3, :3].T @ est[0][:3, :3])
+        if rot <= self.cfg.max_rotation_change_deg:
+            return est
+        log.debug("%s pose rejected: rotation %.1f deg away from the prior", what, rot)
+        return None
 
     def _essential_prior_scale(self, kp_r: np.ndarray, kp_c: np.ndarray, T_prior: Optional[np.ndarray]
                                ) -> Optional[tuple[np.ndarray, np.ndarray]]:

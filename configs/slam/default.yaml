@@ -45,6 +45,7 @@ tracker:
   min_triangulation_deg: 0.5
   rescale_triangulation: false  # monocular: pin new triangulations to the reference's scale
   densify_min_deg: 2.0       # monocular: tracked frames triangulate the keyframe's depth-less matches at this parallax
+  max_rotation_change_deg: 10.0  # a pose whose rotation is this far from the prior's (motion model / PoseNet) is rejected
 
 keyframe:
   max_parallax_px: 80.0
@@ -62,6 +63,13 @@ local_ba:                    # sliding-window bundle adjustment at each new keyf
   huber_px: 2.0
   max_error_px: 4.0          # observations off by more afterwards leave their track
   max_depth: 80.0
+
+global_ba:                   # at the end: all live keyframes and tracks, with the pose graph's closures (gtsam)
+  enabled: true
+  iterations: 15
+  held: 2                    # first live keyframes held at their pose-graph poses (gauge and monocular scale)
+  min_shared: 20             # keyframe pairs with this many common tracks drop their pose-graph edge
+  max_keyframes: 400         # longer runs keep the pose-graph result
 
 backend:
   robust: cauchy

@@ -264,3 +264,18 @@ def test_isam2_holds_back_a_keyframe_without_factors():
     pg.add_odometry(1, 2, step, np.full(6, 0.01))
     pg.update()
     np.testing.assert_allclose(pg.estimate()[2][:3, 3], [2.0, 0, 0], atol=1e-9)
+
+
+def test_relative_factors_list_every_edge_with_its_noise(loop_case):
+    """What the global bundle adjustment receives: every relative factor, closures under the kernel."""
+    gt, odo, loop = loop_case[0], loop_case[1], loop_case[2]
+    pg = _build(gt, odo, robust="huber")
+    pg.add_pose_prior(0, 2, np.linalg.inv(gt[0]) @ gt[2], np.full(6, 0.5))
+    pg.add_loop(*loop, LOOP_SIGMAS)
+    f = pg.relative_factors()
+    assert [k for k, *_ in f] == ["odometry"] * (len(gt) - 1) + ["pose_prior", "loop"]
+    kind, i, j, T, noise = f[0]
+    assert (i, j) == (0, 1)
+    np.testing.assert_allclose(T, odo[0], atol=1e-9)
+    np.testing.assert_allclose(noise.sigmas(), np.maximum(ODO_SIGMAS, 1e-5))
+    assert isinstance(f[-1][4], gtsam.noiseModel.Robust) and not isinstance(noise, gtsam.noiseModel.Robust)

@@ -66,3 +66,52 @@ def test_checkpoint_of_another_config_is_rejected(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "mismatch.pt" in err and "Traceback" not in err
+
+
+def test_config_values_are_type_checked():
+    """A mistyped override names its key instead of failing deep inside the tracker."""
+    with pytest.raises(ValueError, match=r"tracker.radius.*float.*1.0e9"):
+        load_config(None, ["tracker.radius=1e9"])  # YAML: a string
+    with pytest.raises(ValueError, match=r"keyframe.max_frames.*int"):
+        load_config(None, ["keyframe.max_frames=2.5"])
+    with pytest.raises(ValueError, match=r"local_ba.enabled.*bool"):
+        load_config(None, ["local_ba.enabled=1"])
+    cfg = load_config(None, ["tracker.radius=30", "mapping.trunc=0.3", "global_ba.enabled=false"])
+    assert cfg["tracker"]["radius"] == 30.0 and isinstance(cfg["tracker"]["radius"], float)
+    assert cfg["mapping"]["trunc"] == 0.3 and cfg["global_ba"]["enabled"] is False
+
+
+def test_extract_at_twice_the_network_size(predictor):
+    """Keypoints on a 2x image take depth and descriptors from the network's maps in the image's frame:
+    the same values as sampling maps upsampled to the image (bilinear, pixel centres)."""
+    import torch.nn.functional as F
+
+    from slam.keypoints import sample_descriptors
+
+    rng = np.random.default_rng(1)
+    img = rng.random((128, 384, 3)).astype(np.float32)
+    src = DeFeatSource(predictor, {"method": "corners", "n": 200, "min_keypoints": 50})
+    f = src.extract([img])[0]
+    assert f.depth.shape == (128, 384) and f.dense.shape[1:] == (64, 192)
+    kp = f.keypoints
+    assert (kp[:, 0] >= 0).all() and (kp[:, 0] <= 383).all() and (kp[:, 1] <= 127).all()
+    # float64 bilinear on the coarse map at x = (u + 0.5) * w / W - 0.5, clamped at the border
+    d = f.dense.astype(np.float64)
+    x = np.clip((kp[:, 0] + 0.5) * 192 / 384 - 0.5, 0, 191)
+    y = np.clip((kp[:, 1] + 0.5) * 64 / 128 - 0.5, 0, 63)
+    x0, y0 = np.minimum(np.floor(x).astype(int), 190), np.minimum(np.floor(y).astype(int), 62)
+    ax, ay = x - x0, y - y0
+    ref = (d[:, y0, x0] * (1 - ax) * (1 - ay) + d[:, y0, x0 + 1] * ax * (1 - ay)
+           + d[:, y0 + 1, x0] * (1 - ax) * ay + d[:, y0 + 1, x0 + 1] * ax * ay).T
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    np.testing.assert_allclose(f.descriptors, ref, atol=1e-5)
+    # at integer pixels that equals sampling the map upsampled to the image
+    up = F.interpolate(torch.from_numpy(f.dense)[None], size=(128, 384), mode="bilinear", align_corners=False)[0]
+    ki = np.round(kp)
+    np.testing.assert_allclose(sample_descriptors(f.dense, ki, size=(128, 384)), sample_descriptors(up.numpy(), ki),
+                               atol=1e-5)
+    depth_net, _ = predictor.depth_and_features(torch.from_numpy(img).permute(2, 0, 1)[None])
+    up_d = F.interpolate(depth_net, size=(128, 384), mode="bilinear", align_corners=False)[0, 0].numpy()
+    np.testing.assert_allclose(f.depth, up_d, rtol=1e-5)
+    sal = DeFeatSource(predictor, {"method": "saliency", "n": 100}).extract([img])[0]
+    assert sal.keypoints[:, 0].max() > 192  # saliency peaks mapped to image pixels

@@ -96,3 +96,14 @@ def test_inv_pose_and_nearest_rotation_against_numpy():
     P = nearest_rotation(noisy)
     np.testing.assert_allclose(P.T @ P, np.eye(3), atol=1e-12)
     assert np.linalg.det(P) > 0 and np.abs(P - R).max() < 5e-3
+
+
+def test_rotation_angle_against_rotation_vectors():
+    """Against scipy's rotation-vector norm, from 1e-9 rad (where arccos of the trace fails) to near pi."""
+    from slam.geometry_est import rotation_angle_deg
+
+    rng = np.random.default_rng(5)
+    for ang in (0.0, 1e-9, 1e-6, 1e-3, 0.3, 1.0, 2.0, 3.0, np.pi - 1e-6):
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * ang).as_matrix()
+        assert abs(rotation_angle_deg(R) - np.degrees(ang)) < 1e-7 * max(1.0, np.degrees(ang))

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slam.local_ba import LocalBAConfig, associate, bundle_adjust, refine_window, reprojection_errors
+from slam.local_ba import LocalBAConfig, associate, bundle_adjust, refine_window, observation_errors
 from slam.types import FrameFeatures, Keyframe
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 96], [0, 0, 1]])
@@ -59,14 +59,14 @@ def _pose_err(A, B):
     return ang, np.linalg.norm(A[:3, 3] - B[:3, 3])
 
 
-def test_reprojection_errors_match_opencv():
+def test_observation_errors_match_opencv():
     poses, X = _scene()
     cam, pt, uv = _observe(poses, X, noise_px=0.0)
-    err = reprojection_errors(poses, K, cam, pt, uv, X)
+    err = observation_errors(poses, K, cam, pt, uv, X)
     assert err.shape == cam.shape and np.max(err) < 1e-9
     moved = X + [0.0, 0.0, 0.0]
     moved[0, 0] += 1.0  # one point off by 1 m laterally: its observations move
-    err = reprojection_errors(poses, K, cam, pt, uv, moved)
+    err = observation_errors(poses, K, cam, pt, uv, moved)
     assert np.all(err[pt == 0] > 1.0) and np.max(err[pt != 0]) < 1e-9
 
 

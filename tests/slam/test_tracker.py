@@ -149,3 +149,30 @@ def test_motion_model_ignores_pose_graph_corrections(kitti):
     step = np.linalg.norm(tr._velocity[:3, 3])
     assert step < 3 * max(np.linalg.norm(v_before[:3, 3]), 1e-3)  # one frame's motion, not the 5.8 m shift
     assert np.degrees(np.linalg.norm(cv2.Rodrigues(tr._velocity[:3, :3])[0])) < 2.0
+
+
+def test_pose_far_from_the_prior_in_rotation_is_rejected():
+    """A geometric pose 20 degrees away from the motion model's rotation is a degenerate solution."""
+    from slam.types import FrameFeatures, Keyframe
+
+    K, kp_r, kp_c, z_r, T_true = _two_view(seed=2)
+    n = len(kp_r)
+    ref = Keyframe(0, 0, "s", np.eye(4), FrameFeatures(kp_r, np.zeros((n, 4), np.float32),
+                                                       kp_depth=z_r.astype(np.float32)),
+                   np.zeros((192, 640, 3), np.uint8), K)
+    cur = FrameFeatures(kp_c, np.zeros((n, 4), np.float32))
+    tr = Tracker(K, (192, 640), TrackerConfig(max_rotation_change_deg=10.0))
+    m = np.c_[np.arange(n), np.arange(n)]
+
+    def turned(deg):
+        T = T_true.copy()
+        T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(deg), 0.0]))[0] @ T[:3, :3]
+        return T
+
+    for deg, accepted in ((0.0, True), (6.0, True), (-20.0, False), (20.0, False)):
+        est = tr._geometry(ref, cur, m, ref.feats.kp_depth, turned(deg))
+        assert (est is not None) == accepted, deg
+        if accepted:
+            dR = est["T"][:3, :3].T @ T_true[:3, :3]
+            assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
+    assert tr._geometry(ref, cur, m, ref.feats.kp_depth, None) is not None  # no prior: no gate

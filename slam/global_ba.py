@@ -1,0 +1,87 @@
+"""Global bundle adjustment at the end of a run: every live keyframe and every landmark track at once,
+with the pose graph's closures as relative-pose factors.
+
+Why: the sliding window fixes each new keyframe's scale against its last few predecessors, so a
+monocular run still accumulates scale drift, and an SE(3) pose graph cannot undo it (a loop
+closure only pulls the ends together). Adjusting all keyframes against all their observations
+spreads the error over the whole run; with the closures in the same problem the points are free to
+take up a gradual change of scale along the loop, which is what a Sim(3) graph would do.
+
+Pose-graph edges between keyframes that share enough tracks are left out: the reprojections of
+those tracks hold the same information, and counting it twice would pin the drifted scale.
+Keyframes with few shared tracks (tracking loss, PoseNet links) keep their edges, so every pose
+stays constrained. The first ``held`` live keyframes and every reference keyframe stay where the
+pose graph put them (gauge and scale).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .local_ba import LocalBAConfig, bundle_adjust, gather_tracks, observation_errors, summarise, write_back
+from .types import Keyframe
+
+
+@dataclass
+class GlobalBAConfig:
+    """Final adjustment (configs/slam/default.yaml, section ``global_ba``)."""
+
+    enabled: bool = True
+    iterations: int = 15
+    held: int = 2            # first live keyframes held at their pose-graph poses (>= 2: monocular scale)
+    min_shared: int = 20     # keyframe pairs observing this many common tracks drop their pose-graph edge
+    max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
+
+
+def shared_tracks(keyframes: list[Keyframe]) -> dict[tuple[int, int], int]:
+    """Number of landmark tracks each pair of keyframes (by id, smaller first) observes in common."""
+    ids = [np.unique(kf.landmarks[kf.landmarks >= 0]) if kf.landmarks is not None else np.zeros(0, np.int64)
+           for kf in keyframes]
+    out = {}
+    for a in range(len(keyframes)):
+        for b in range(a + 1, len(keyframes)):
+            n = int(np.intersect1d(ids[a], ids[b], assume_unique=True).size)
+            if n:
+                out[(keyframes[a].kf_id, keyframes[b].kf_id)] = n
+    return out
+
+
+def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], anchors: dict[int, np.ndarray],
+               cfg: GlobalBAConfig, ba: LocalBAConfig) -> Optional[dict]:
+    """Adjust ``keyframes`` (the live run, oldest first) in place; returns statistics or None if skipped.
+
+    Args:
+        keyframes: live keyframes; their poses, ``kp_depth`` and ``landmarks`` are updated.
+        K: (3, 3) intrinsics at working resolution.
+        factors: the pose graph's ``(kind, i, j, T_i_j, noise)`` (:meth:`PoseGraph.relative_factors`).
+        anchors: poses of keyframes that are held and observe nothing here (reference session).
+        cfg, ba: this stage's config and the bundle-adjustment one (kernel, sigma, outlier gate).
+    """
+    if not cfg.enabled or len(keyframes) <= cfg.held or len(keyframes) > cfg.max_keyframes:
+        return None
+    tracks = gather_tracks(keyframes, K, ba.max_depth)
+    if tracks is None:
+        return None
+    cam, kp, pidx, uv, pts = tracks
+    index = {kf.kf_id: c for c, kf in enumerate(keyframes)}
+    for kf_id in anchors:
+        index.setdefault(kf_id, len(index))
+    poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in keyframes] + \
+             [np.asarray(anchors[k], np.float64) for k in index if k not in {kf.kf_id for kf in keyframes}]
+    held = np.zeros(len(poses0), bool)
+    held[:max(1, cfg.held)] = True
+    held[len(keyframes):] = True
+    shared = shared_tracks(keyframes)
+    between = [(index[i], index[j], T, noise) for kind, i, j, T, noise in factors
+               if i in index and j in index and not (held[index[i]] and held[index[j]])
+               and (kind in ("loop", "cross_session") or shared.get((min(i, j), max(i, j)), 0) < cfg.min_shared)]
+    before = observation_errors(poses0, K, cam, pidx, uv, pts)
+    run = LocalBAConfig(**{**ba.__dict__, "iterations": cfg.iterations})
+    poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between)
+    n = len(keyframes)
+    write_back(keyframes, held[:n], poses[:n], cam, kp, pidx, pts_ba, err, ba)
+    stats = summarise(before, err, len(pts), ba)
+    stats["edges"] = len(between)
+    return stats

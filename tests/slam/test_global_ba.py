@@ -1,0 +1,116 @@
+"""Global bundle adjustment: scale drift over a chain of keyframes, which edges it keeps, the gauge."""
+import gtsam
+import numpy as np
+import pytest
+
+from slam.global_ba import GlobalBAConfig, adjust_all, shared_tracks
+from slam.local_ba import LocalBAConfig
+
+from test_local_ba import K, _kf, _observe, _pose_err, _rot  # same folder: pytest puts it on sys.path
+
+
+def _chain(n=10, seed=3):
+    """Cameras 1 m apart along z with a slow yaw; points on side walls and ahead, seen by a few cameras each."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for c in range(n):
+        T = np.eye(4)
+        T[:3, :3] = _rot([0, 1, 0], 1.5 * c)
+        T[:3, 3] = [0.05 * c * c / 2, 0.0, 1.0 * c]
+        poses.append(T)
+    X = np.c_[rng.choice([-5.0, 5.0], 900) + rng.normal(0, 0.3, 900), rng.uniform(-2, 2, 900),
+              rng.uniform(3, n + 18, 900)]
+    return poses, X
+
+
+def _drifted_keyframes(poses, X, drift=0.96, noise_px=0.2):
+    """Keyframes as a drifting monocular tracker leaves them: each step and each keyframe's depths
+    shrink by ``drift`` per keyframe after the first two (which fix the scale)."""
+    cam, pt, uv = _observe(poses, X, noise_px=noise_px, seed=4)
+    kfs, scale = [], 1.0
+    T_prev_true, T_prev = poses[0], poses[0].copy()
+    for c, T in enumerate(poses):
+        if c >= 2:
+            scale *= drift
+        step = np.linalg.inv(T_prev_true) @ T
+        step[:3, 3] *= scale
+        T0 = T.copy() if c == 0 else T_prev @ step
+        sel = cam == c
+        Xc = (np.linalg.inv(T) @ np.c_[X[pt[sel]], np.ones(sel.sum())].T).T[:, :3]
+        kf = _kf(c, uv[sel], T0, depth=(Xc[:, 2] * scale).astype(np.float32))
+        kf.landmarks = pt[sel].astype(np.int64)
+        kfs.append(kf)
+        T_prev_true, T_prev = T, T0
+    return kfs
+
+
+def _noise(sig=0.01):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.full(6, sig))
+
+
+def test_shared_tracks_against_sets():
+    poses, X = _chain(n=6)
+    kfs = _drifted_keyframes(poses, X)
+    kfs[2].landmarks[::3] = -1
+    got = shared_tracks(kfs)
+    for a in range(len(kfs)):
+        for b in range(a + 1, len(kfs)):
+            sa = {int(v) for v in kfs[a].landmarks if v >= 0}
+            sb = {int(v) for v in kfs[b].landmarks if v >= 0}
+            assert got.get((a, b), 0) == len(sa & sb)
+
+
+@pytest.mark.parametrize("noise_px,tol_m", [(0.0, 1e-4), (0.2, 0.08)])
+def test_adjust_all_removes_scale_drift_and_holds_the_gauge(noise_px, tol_m):
+    poses, X = _chain()
+    kfs = _drifted_keyframes(poses, X, noise_px=noise_px)
+    held = [kf.T_world_cam.copy() for kf in kfs[:2]]
+    before = max(_pose_err(kf.T_world_cam, T)[1] for kf, T in zip(kfs, poses))
+    assert before > 1.0  # 4 % per keyframe: the last one is metres off
+    stats = adjust_all(kfs, K, [], {}, GlobalBAConfig(iterations=30), LocalBAConfig())
+    assert stats is not None and stats["rmse_after"] < 0.5 < stats["rmse_before"]
+    assert stats["outliers"] == 0
+    for kf, T in zip(kfs[:2], held):
+        np.testing.assert_array_equal(kf.T_world_cam, T)
+    errs = [_pose_err(kf.T_world_cam, T) for kf, T in zip(kfs, poses)]
+    assert max(e[1] for e in errs) < tol_m and max(e[0] for e in errs) < 0.05  # noise-limited with noise
+    # the depths written back are the true ones again (they were up to 30 % short)
+    last = kfs[-1]
+    z_true = (np.linalg.inv(poses[-1]) @ np.c_[X[last.landmarks[last.landmarks >= 0]],
+                                               np.ones((last.landmarks >= 0).sum())].T).T[:, 2]
+    rel = np.abs(last.feats.kp_depth[last.landmarks >= 0] / z_true - 1)
+    assert np.nanmedian(rel) < 0.01 + tol_m
+
+
+def test_adjust_all_keeps_edges_only_where_tracks_do_not_hold_the_pose():
+    poses, X = _chain(n=8)
+    kfs = _drifted_keyframes(poses, X, drift=1.0)
+    lost = kfs[-1]  # a keyframe after tracking loss: no tracks, linked by an odometry edge only
+    lost.landmarks[:] = -1
+    lost.T_world_cam = lost.T_world_cam @ np.c_[np.r_[_rot([1, 0, 0], 5.0), np.zeros((1, 3))], [1.0, -0.5, 0.3, 1]]
+    T_true_67 = np.linalg.inv(poses[6]) @ poses[7]
+    wrong = np.eye(4)
+    wrong[:3, 3] = [3.0, 0, 0]  # an edge the tracks contradict: dropped, it must not pull
+    factors = [("odometry", 6, 7, T_true_67, _noise()), ("odometry", 3, 4, wrong, _noise(1e-3)),
+               ("loop", 0, 5, np.linalg.inv(poses[0]) @ poses[5], _noise(0.05))]
+    stats = adjust_all(kfs, K, factors, {}, GlobalBAConfig(iterations=30), LocalBAConfig())
+    assert stats["edges"] == 2  # the loop and the lost keyframe's edge
+    rot, pos = _pose_err(kfs[4].T_world_cam, poses[4])
+    assert pos < 0.02 and rot < 0.05
+    rot, pos = _pose_err(lost.T_world_cam, kfs[6].T_world_cam @ T_true_67)
+    assert pos < 1e-3 and rot < 1e-2
+
+
+def test_adjust_all_holds_reference_anchors_and_skips_small_or_disabled_runs():
+    poses, X = _chain(n=6)
+    kfs = _drifted_keyframes(poses, X, drift=1.0)
+    T_ref = np.eye(4)
+    T_ref[:3, 3] = [0.0, 0.0, -2.0]
+    # a cross-session closure to a held reference keyframe that no keyframe observes tracks with
+    factors = [("cross_session", 100, 3, np.linalg.inv(T_ref) @ poses[3], _noise(0.05))]
+    stats = adjust_all(kfs, K, factors, {100: T_ref}, GlobalBAConfig(iterations=20), LocalBAConfig())
+    assert stats["edges"] == 1
+    assert _pose_err(kfs[3].T_world_cam, poses[3])[1] < 0.02
+    assert adjust_all(kfs[:2], K, [], {}, GlobalBAConfig(), LocalBAConfig()) is None
+    assert adjust_all(kfs, K, [], {}, GlobalBAConfig(enabled=False), LocalBAConfig()) is None
+    assert adjust_all(kfs, K, [], {}, GlobalBAConfig(max_keyframes=5), LocalBAConfig()) is None
