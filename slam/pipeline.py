@@ -52,6 +52,7 @@ class RunResult:
     relocalised: bool = False
     frame_seconds: list[float] = field(default_factory=list)  # wall time per frame (chunked network time shared)
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
+    poses_graph: Optional[np.ndarray] = None  # (N, 4, 4) after the pose graph, before the global adjustment
 
 
 def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
@@ -279,13 +280,15 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     except RuntimeError as e:
         log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
         after = before
+    frame_to_kf = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
+    graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
     live_after = _global_adjust(tracker, bk, cfg, K, after)
-    poses = np.stack(be.interpolate_non_keyframes(before, live_after, [(r.ref_kf, r.T_ref_cam) for r in tracker.results]))
+    poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0
     for k, kf in tracker.keyframes.items():
         kf.T_world_cam = live_after[k]
     return RunResult(
-        poses=poses, poses_frontend=frontend_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
+        poses=poses, poses_frontend=frontend_poses, poses_graph=graph_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
         keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=live_after,
         methods=[r.method for r in tracker.results], lost=np.array([r.lost for r in tracker.results]),
         skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=bk.graph.n_cross_session,

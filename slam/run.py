@@ -91,6 +91,7 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
             detailed = _evaluate(gt, res.poses)
             m = {align: r.metrics for align, r in detailed.items()}
             m_fe = _metrics(gt, res.poses_frontend)
+            m_pg = _metrics(gt, res.poses_graph) if res.poses_graph is not None else m_fe
         except ValueError as e:  # e.g. a degenerate (straight, too short) path cannot be Sim(3)-aligned
             log.warning("no trajectory metrics: %s", e)
             metrics.update(ate_sim3=None, ate_se3=None, eval_error=str(e))
@@ -99,7 +100,8 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
                        rpe_trans=m["sim3"]["rpe_trans_rmse"], rpe_rot_deg=m["sim3"]["rpe_rot_deg_rmse"],
                        kitti_t_err_pct=m["sim3"]["kitti_t_err_pct"],
                        kitti_r_err_deg_per_100m=m["sim3"]["kitti_r_err_deg_per_100m"],
-                       ate_sim3_frontend_only=m_fe["sim3"]["ate_rmse"], eval=m)
+                       ate_sim3_frontend_only=m_fe["sim3"]["ate_rmse"], ate_sim3_pose_graph=m_pg["sim3"]["ate_rmse"],
+                       eval=m)
         paths["plot"] = out / "trajectory.png"
         aligned = detailed["sim3"]  # the plot shows what the ATE measured
         plot_trajectories(aligned.gt, aligned.est_aligned, paths["plot"], errors=aligned.ate,
@@ -210,7 +212,8 @@ def _main(args) -> int:
     print(line)
     if metrics.get("ate_sim3") is not None:
         print(f"ATE (Sim3) {metrics['ate_sim3']:.3f} m, ATE (SE3) {metrics['ate_se3']:.3f} m, "
-              f"front end only (Sim3) {metrics['ate_sim3_frontend_only']:.3f} m")
+              f"front end only (Sim3) {metrics['ate_sim3_frontend_only']:.3f} m, "
+              f"after the pose graph (Sim3) {metrics['ate_sim3_pose_graph']:.3f} m")
     for k, v in metrics["outputs"].items():
         print(f"  {k:18s} {v}")
     return 0

@@ -259,7 +259,7 @@ class Tracker:
 
     # ------------------------------------------------------------------ geometry
     def _estimate(self, ref: Keyframe, feats: FrameFeatures, T_prior: Optional[np.ndarray],
-                  fallback: bool = True) -> Optional[dict]:
+                  fallback: bool = True, gate: bool = True) -> Optional[dict]:
         """Match ``feats`` to ``ref`` and estimate ``T_cur_ref``; None when geometry fails.
 
         With a prior, matching is guided first; ``fallback`` retries unguided when that gave few inliers.
@@ -277,7 +277,7 @@ class Tracker:
                 prior_pix = project(transform(T_prior, backproject(ref.feats.keypoints, zz, self.K)), self.K)
             m = match(ref.feats.descriptors, feats.descriptors, ref.feats.kind, c.ratio, c.mutual,
                       prior_pix=prior_pix, radius=c.radius if guided else None, kp_b=feats.keypoints)
-            est = self._geometry(ref, feats, m, kd, T_prior)
+            est = self._geometry(ref, feats, m, kd, T_prior, gate)
             if est is not None and (best is None or est["n_inliers"] > best["n_inliers"]):
                 best = est
             if best is not None and best["n_inliers"] >= 2 * c.min_inliers:
@@ -285,28 +285,29 @@ class Tracker:
         return best
 
     def _geometry(self, ref: Keyframe, feats: FrameFeatures, m: np.ndarray, kd: np.ndarray,
-                  T_prior: Optional[np.ndarray] = None) -> Optional[dict]:
+                  T_prior: Optional[np.ndarray] = None, gate: bool = True) -> Optional[dict]:
         c = self.cfg
         if len(m) < c.min_inliers:
             return None
+        T_gate = T_prior if gate else None
         kp_r = ref.feats.keypoints[m[:, 0]].astype(np.float64)
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         z = kd[m[:, 0]].astype(np.float64)
         z = np.where(z < c.max_depth, z, np.nan)
         pnp = self._plausible(pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, c.seed,
-                                       c.max_depth), T_prior, "pnp")
+                                       c.max_depth), T_gate, "pnp")
         n_p = int(pnp[1].sum()) if pnp is not None else 0
         # the essential matrix wins only with prefer_essential_ratio times PnP's inliers among the
         # matches with depth; when there are not that many such matches it cannot win: skip it
         ess = None
         if pnp is None or c.prefer_essential_ratio * n_p < int(np.isfinite(z).sum()):
             ess = self._plausible(pose_essential(kp_r, kp_c, self.K, z, c.essential_max_error, self.hw, c.min_inliers,
-                                                 c.seed), T_prior, "essential")
+                                                 c.seed), T_gate, "essential")
         # compare on the matches PnP could use (those with depth): the essential matrix also
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
         if pnp is None and ess is None:
-            ess = self._plausible(self._essential_prior_scale(kp_r, kp_c, T_prior), T_prior, "essential")
+            ess = self._plausible(self._essential_prior_scale(kp_r, kp_c, T_prior), T_gate, "essential")
             if ess is None:
                 return None
         if pnp is not None and not (ess is not None and n_e > c.prefer_essential_ratio * n_p):
@@ -446,12 +447,15 @@ class Tracker:
         if lazy and (self._last is None or not self._has_depth(self.ref)):
             prior, lazy = prior(), False
         T_prior = self._prior(None if lazy else prior)
+        # geometry is judged against the constant-velocity model, not against PoseNet: a network
+        # trained elsewhere is the less reliable of the two (KITTI with the synthetic model: 15 -> 26 lost frames)
+        learned = prior is not None and not lazy
         if not self._has_depth(self.ref):
             return self._track_uninitialised(index, image, feats, timestamp, T_prior)
-        est = self._estimate(self.ref, feats, T_prior)
+        est = self._estimate(self.ref, feats, T_prior, gate=not learned)
         if est is None and lazy:  # the motion model misled guided matching (or nothing matched): ask the prior
             T_prior = self._prior(prior())
-            est = self._estimate(self.ref, feats, T_prior)
+            est = self._estimate(self.ref, feats, T_prior, gate=False)
         if est is None:
             return self._track_failed(index, image, feats, timestamp, T_prior)
         self._densify(self.ref, feats, est)

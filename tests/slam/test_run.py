@@ -35,7 +35,8 @@ def test_end_to_end_outputs(orb_run):
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 12 and m["keyframes"] >= 2 and m["fps"] > 0
     assert np.isfinite(m["ate_sim3"]) and m["ate_sim3"] < 0.5  # ~1 m of driving
-    for key in ("ate_se3", "rpe_trans", "kitti_t_err_pct", "loop_closures", "cross_session_closures",
+    for key in ("ate_se3", "rpe_trans", "kitti_t_err_pct", "ate_sim3_frontend_only", "ate_sim3_pose_graph",
+                "loop_closures", "cross_session_closures",
                 "tracking_failures", "config", "checkpoint", "version"):
         assert key in m
     assert m["config"]["frontend"]["kind"] == "orb"
