@@ -176,3 +176,24 @@ def test_pose_far_from_the_prior_in_rotation_is_rejected():
             dR = est["T"][:3, :3].T @ T_true[:3, :3]
             assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
     assert tr._geometry(ref, cur, m, ref.feats.kp_depth, None) is not None  # no prior: no gate
+
+
+def test_posenet_prior_does_not_gate_the_geometry():
+    """The rotation gate trusts the motion model, not PoseNet: a learned prior 20 degrees off still
+    lets the correct PnP pose through (a network trained elsewhere is often that wrong)."""
+    from slam.types import FrameFeatures
+
+    K, kp_r, kp_c, z_r, T_true = _two_view(seed=3)
+    n = len(kp_r)
+    desc = np.random.default_rng(4).normal(size=(n, 32)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    img = np.zeros((192, 640, 3), np.uint8)
+    tr = Tracker(K, (192, 640), TrackerConfig(max_rotation_change_deg=10.0))
+    tr.track(0, img, FrameFeatures(kp_r.astype(np.float32), desc, kp_depth=z_r.astype(np.float32)))
+    T_off = T_true.copy()
+    T_off[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(20.0), 0.0]))[0] @ T_off[:3, :3]
+    res = tr.track(1, img, FrameFeatures(kp_c.astype(np.float32), desc.copy()), prior=(0, T_off))
+    assert res.method == "pnp" and not res.lost
+    T_cur_ref = np.linalg.inv(res.T_ref_cam)
+    dR = T_cur_ref[:3, :3].T @ T_true[:3, :3]
+    assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
