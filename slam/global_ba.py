@@ -15,7 +15,7 @@ pose graph put them (gauge and scale).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import numpy as np
@@ -66,10 +66,10 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
         return None
     cam, kp, pidx, uv, pts = tracks
     index = {kf.kf_id: c for c, kf in enumerate(keyframes)}
-    for kf_id in anchors:
-        index.setdefault(kf_id, len(index))
+    held_only = [k for k in anchors if k not in index]
+    index.update({k: len(keyframes) + a for a, k in enumerate(held_only)})
     poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in keyframes] + \
-             [np.asarray(anchors[k], np.float64) for k in index if k not in {kf.kf_id for kf in keyframes}]
+             [np.asarray(anchors[k], np.float64) for k in held_only]
     held = np.zeros(len(poses0), bool)
     held[:max(1, cfg.held)] = True
     held[len(keyframes):] = True
@@ -78,7 +78,7 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
                if i in index and j in index and not (held[index[i]] and held[index[j]])
                and (kind in ("loop", "cross_session") or shared.get((min(i, j), max(i, j)), 0) < cfg.min_shared)]
     before = observation_errors(poses0, K, cam, pidx, uv, pts)
-    run = LocalBAConfig(**{**ba.__dict__, "iterations": cfg.iterations})
+    run = replace(ba, iterations=cfg.iterations)
     poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between)
     n = len(keyframes)
     write_back(keyframes, held[:n], poses[:n], cam, kp, pidx, pts_ba, err, ba)

@@ -448,7 +448,7 @@ class Tracker:
             prior, lazy = prior(), False
         T_prior = self._prior(None if lazy else prior)
         # geometry is judged against the constant-velocity model, not against PoseNet: a network
-        # trained elsewhere is the less reliable of the two (KITTI with the synthetic model: 15 -> 26 lost frames)
+        # trained elsewhere is the less reliable of the two (KITTI, synthetic model: 26 lost frames instead of 18)
         learned = prior is not None and not lazy
         if not self._has_depth(self.ref):
             return self._track_uninitialised(index, image, feats, timestamp, T_prior)
