@@ -155,7 +155,12 @@ class Tracker:
             kf_prev, kf_cur = self.keyframes.get(prev.ref_kf), self.keyframes.get(res.ref_kf)
             prev_world = kf_prev.T_world_cam @ prev.T_ref_cam if kf_prev is not None else prev.T_world_cam
             cur_world = kf_cur.T_world_cam @ res.T_ref_cam if kf_cur is not None else res.T_world_cam
-            self._velocity = inv_pose(prev_world) @ cur_world
+            # project onto SO(3): frames predicted from the velocity feed the next velocity, and
+            # inv_pose's R^T is the inverse only of an exact rotation, so the error doubled per
+            # lost frame (1e-6 -> 3.5e-3 over one night outage, then the pose graph refused the keyframe)
+            V = inv_pose(prev_world) @ cur_world
+            V[:3, :3] = nearest_rotation(V[:3, :3])
+            self._velocity = V
         self._last = (res.ref_kf, T_ref_cur) if not res.is_keyframe else (res.ref_kf, np.eye(4))
         self.results.append(res)
         return res
@@ -163,7 +168,9 @@ class Tracker:
     # ------------------------------------------------------------------ keyframes
     def _add_keyframe(self, index: int, image: np.ndarray, feats: FrameFeatures, T_world: np.ndarray,
                       timestamp: float) -> Keyframe:
-        kf = Keyframe(kf_id=self.next_id, frame_index=index, session=self.session, T_world_cam=T_world.copy(),
+        T_world = np.array(T_world, np.float64)
+        T_world[:3, :3] = nearest_rotation(T_world[:3, :3])
+        kf = Keyframe(kf_id=self.next_id, frame_index=index, session=self.session, T_world_cam=T_world,
                       feats=feats, image=image, K=self.K.copy(), timestamp=float(timestamp), segment=self.segment)
         self.next_id += 1
         self.keyframes[kf.kf_id] = kf

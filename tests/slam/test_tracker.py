@@ -197,3 +197,29 @@ def test_posenet_prior_does_not_gate_the_geometry():
     T_cur_ref = np.linalg.inv(res.T_ref_cam)
     dR = T_cur_ref[:3, :3].T @ T_true[:3, :3]
     assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
+
+
+def test_long_outage_keeps_poses_on_so3():
+    """Frames predicted from the velocity feed the next velocity: without re-projection onto SO(3)
+    a 1e-6 error doubled per lost frame until the pose graph refused a keyframe (found by the bench:
+    ORB + learned depth at night). Thirty skipped frames must leave every pose a rotation."""
+    from slam.types import FrameFeatures
+
+    K, kp_r, _, z_r, _ = _two_view(seed=5)
+    n = len(kp_r)
+    desc = np.random.default_rng(6).normal(size=(n, 8)).astype(np.float32)
+    tr = Tracker(K, (192, 640), TrackerConfig())
+    tr.track(0, np.zeros((192, 640, 3), np.uint8), FrameFeatures(kp_r.astype(np.float32), desc,
+                                                                   kp_depth=z_r.astype(np.float32)))
+    V = np.eye(4)
+    V[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(3.0), 0.0]))[0] * (1 + 1e-6)  # slightly off SO(3)
+    V[:3, 3] = [0.0, 0.0, 1.0]
+    tr._velocity = V
+    for i in range(1, 31):
+        tr.skip(i, "unreadable")
+
+    def orth(T):
+        return np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max()
+
+    assert orth(tr._velocity) < 1e-12
+    assert max(orth(r.T_world_cam) for r in tr.results) < 1e-5
