@@ -24,7 +24,7 @@ from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .matching import match
 from .tracker import Tracker, TrackerConfig
-from .types import FrameFeatures, Keyframe
+from .types import Keyframe
 
 log = logging.getLogger(__name__)
 REFERENCE_ID_OFFSET = 1_000_000  # reference keyframes' ids in the pose graph (unique across sessions)
