@@ -101,7 +101,6 @@ class PoseGraph:
             raise ValueError(f"PoseGraph: robust_param must be > 0, got {robust_param}")
         self.robust, self.robust_param = robust, float(robust_param)
         self._graph = gtsam.NonlinearFactorGraph()     # every non-closure factor, for the batch solve
-        self._closures: list[tuple] = []               # (i, j, Pose3, sigmas): kernel chosen per solve
         # iSAM2 cannot revisit a closure it has down-weighted, so it uses the convex Huber kernel;
         # a redescending Cauchy is only applied in the batch solve, warm-started from Huber.
         self._isam_kernel = "none" if robust == "none" else "huber"
@@ -166,11 +165,14 @@ class PoseGraph:
         self._counts[kind] += 1
         self._edges.append((kind, int(i), int(j), meas, sig))
         if robust:
-            closure = (int(i), int(j), meas, sig)
-            self._closures.append(closure)
-            self._new_graph.add(self._closure_factor(closure, self._isam_kernel))
+            self._new_graph.add(self._closure_factor((int(i), int(j), meas, sig), self._isam_kernel))
         else:
             self._add(gtsam.BetweenFactorPose3(_key(i), _key(j), meas, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+
+    @property
+    def _closures(self) -> list[tuple]:
+        """(i, j, Pose3, sigmas) of every loop and cross-session closure: the kernel is chosen per solve."""
+        return [(i, j, meas, sig) for kind, i, j, meas, sig in self._edges if kind in ("loop", "cross_session")]
 
     def _closure_factor(self, closure: tuple, kernel: str) -> gtsam.BetweenFactorPose3:
         i, j, meas, sig = closure

@@ -300,18 +300,14 @@ def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, aft
     """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``;
     returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails)."""
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
-    saved = [(None if kf.feats.kp_depth is None else kf.feats.kp_depth.copy(),
-              None if kf.landmarks is None else kf.landmarks.copy()) for kf in live]
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     try:
         stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, GlobalBAConfig(**cfg["global_ba"]),
                            LocalBAConfig(**cfg["local_ba"]))
-    except RuntimeError as e:  # gtsam: an indeterminate system; the pose-graph solution stands
+    except RuntimeError as e:  # gtsam failed inside the solve, before anything was written back
         log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
-        for kf, (z, lm) in zip(live, saved):
-            kf.T_world_cam, kf.feats.kp_depth, kf.landmarks = after[kf.kf_id], z, lm
         stats = None
     if stats is not None:
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
