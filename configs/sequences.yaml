@@ -16,6 +16,10 @@ kitti_raw_defaults: {type: kitti_raw, path: kitti_raw, camera: 2}
 sequences:
   synthetic_day:   {type: synthetic, condition: day,   seed: 0, frames: 300, size: [192, 640]}
   synthetic_night: {type: synthetic, condition: night, seed: 0, frames: 300, size: [192, 640]}
+  # A second town (another seed: other streets, buildings, route): training data for the
+  # cross-domain feature loss, so that the evaluation town's ground truth is never trained on.
+  synthetic_day_town1:   {type: synthetic, condition: day,   seed: 1, frames: 300, size: [192, 640]}
+  synthetic_night_town1: {type: synthetic, condition: night, seed: 1, frames: 300, size: [192, 640]}
 
   # KITTI odometry 00-10 (ground-truth poses). cameras: the first camera folder present is used
   # (2 = left colour, 0 = left grey). The shared excerpt of 07 holds image_0 frames 0-159 only.

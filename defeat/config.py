@@ -65,6 +65,20 @@ DEFAULTS: dict[str, Any] = {
         "amp": False,                # CUDA only: bfloat16/float16 autocast
         "grad_clip": 0.0,            # 0: off
         "max_bad_steps": 20,         # consecutive non-finite losses before the run stops
+        "init_from": None,           # checkpoint whose network weights start the run (fine-tuning)
+    },
+    # Cross-domain consistency (the paper's proposed future work, section 5): eq. 7-8 between aligned
+    # frames of two runs of one place, from their ground-truth depth and poses (defeat.losses.cross_domain).
+    "cross_domain": {
+        "weight": 0.0,               # 0: off, the paper's objective
+        "runs": [],                  # [[run_a, run_b], ...] registry names with poses and depth
+        "batch_size": 2,
+        "max_positives": 3000,
+        "margin": 0.5,
+        "max_dist": 3.0,             # pair frames whose camera centres are this close ...
+        "max_angle_deg": 15.0,       # ... and whose optical axes are this close
+        "depth_tol": 0.05,           # relative depth agreement that marks a correspondence visible
+        "max_depth": 60.0,
     },
 }
 
@@ -73,6 +87,7 @@ _NULLABLE: dict[str, tuple[type, ...]] = {
     "data.data_root": (str,),
     "data.max_frames": (int,),
     "model.pretrained": (str,),
+    "train.init_from": (str,),
 }
 
 
@@ -127,6 +142,13 @@ def validate(cfg: dict) -> dict:
     h, w = out["data"]["size"]
     if h % 32 or w % 32:
         raise ConfigError(f"config key 'data.size' must be divisible by 32, got {out['data']['size']}")
+    xd = out["cross_domain"]
+    if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
+        raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")
+    if any(not isinstance(r, list) or len(r) != 2 or not all(isinstance(x, str) for x in r) for r in xd["runs"]):
+        raise ConfigError(f"config key 'cross_domain.runs' must be a list of [run_a, run_b] name pairs, got {xd['runs']!r}")
+    if xd["weight"] > 0 and not out["model"]["use_features"]:
+        raise ConfigError("cross_domain.weight > 0 trains FeatNet: it needs model.use_features=true")
     if out["loss"]["mining"] not in ("global", "local", "global+local"):
         raise ConfigError(f"config key 'loss.mining' must be global, local or global+local, got {out['loss']['mining']!r}")
     return out

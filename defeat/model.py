@@ -9,7 +9,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .config import DEFAULTS
 from .geometry import pose_vec_to_mat
+from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
 from .losses.objective import LossConfig, defeat_objective
 from .nets import NetConfig, build_networks
 
@@ -36,6 +38,7 @@ class DeFeatModel(nn.Module):
         super().__init__()
         self.nets = build_networks(net_config(cfg))
         self.loss_cfg = loss_config(cfg)
+        self.cross_cfg = dict(cfg.get("cross_domain") or DEFAULTS["cross_domain"])
 
     @property
     def use_features(self) -> bool:
@@ -47,15 +50,19 @@ class DeFeatModel(nn.Module):
         return pose_vec_to_mat(axisangle, translation)
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, net_in: torch.Tensor | None = None,
-                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                generator: torch.Generator | None = None,
+                cross: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Loss terms of a batch of triplets.
 
         Args:
             images: (B, 3, 3, h, w) frames (t-k, t, t+k) in [0, 1], used by the losses.
             K: (B, 3, 3) intrinsics at (h, w).
             net_in: (B, 3, 3, h, w) augmented copies fed to the networks (defaults to ``images``).
+            cross: a batch of :meth:`defeat.data.aligned.AlignedPairs.batch` for the cross-domain term
+                (its weight is ``cross_domain.weight``), or None.
         Returns:
-            the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...).
+            the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...), with
+            "cross_domain" (unweighted) when ``cross`` is given.
         """
         net_in = images if net_in is None else net_in
         B = images.shape[0]
@@ -72,4 +79,21 @@ class DeFeatModel(nn.Module):
             # One FeatNet call over all 3B frames (eq. 3).
             f = self.nets["feat"](net_in.flatten(0, 1)).unflatten(0, (B, 3))
             feats = {k: f[:, i] for i, k in enumerate((-1, 0, 1))}
-        return defeat_objective(frames, disps, poses, K, feats, self.loss_cfg, generator=generator)
+        out = defeat_objective(frames, disps, poses, K, feats, self.loss_cfg, generator=generator)
+        if cross is not None:
+            out["cross_domain"] = self.cross_domain(cross, generator)
+            out["loss"] = out["loss"] + self.cross_cfg["weight"] * out["cross_domain"]
+        return out
+
+    def cross_domain(self, cross: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Cross-domain contrastive loss of a batch of aligned pairs (one FeatNet call for both runs)."""
+        if not self.use_features:
+            raise ValueError("the cross-domain loss trains FeatNet; this model has none (model.use_features=false)")
+        c, lc = self.cross_cfg, self.loss_cfg
+        B = cross["image_a"].shape[0]
+        f = self.nets["feat"](torch.cat([cross["image_a"], cross["image_b"]]))
+        pix, valid = aligned_correspondences(cross["depth_a"], cross["depth_b"], cross["T_b_a"], cross["K"],
+                                             c["depth_tol"], c["max_depth"])
+        terms = cross_domain_contrastive(f[:B], f[B:], pix, valid, c["max_positives"], lc.n_negatives, c["margin"],
+                                         lc.mining, lc.local_radius, lc.global_min_dist, generator)
+        return terms.loss

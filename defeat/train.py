@@ -24,12 +24,13 @@ from . import __version__
 from .checkpoint import (CheckpointError, check_compatible, load_checkpoint, load_model_state,
                          make_checkpoint, save_atomic)
 from .config import ConfigError, load_config
+from .data.aligned import AlignedPairs
 from .data.errors import DatasetError
 from .device import pick_device
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
 
-TERMS = ("photo", "smooth", "feat_warp", "contrastive")
+TERMS = ("photo", "smooth", "feat_warp", "contrastive", "cross_domain")
 
 
 def build_data(cfg: dict, data_root: str | None) -> TripletSet:
@@ -47,12 +48,24 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet:
     return TripletSet(seqs, tuple(d["size"]), d["frame_gap"])
 
 
+def build_cross(cfg: dict, data_root: str | None) -> AlignedPairs | None:
+    """Aligned pairs of the configured ``cross_domain.runs``, or None when the term is off."""
+    from .data.registry import open_sequence
+
+    c = cfg["cross_domain"]
+    if c["weight"] <= 0:
+        return None
+    root = data_root or cfg["data"]["data_root"]
+    runs = [(open_sequence(a, data_root=root), open_sequence(b, data_root=root)) for a, b in c["runs"]]
+    return AlignedPairs(runs, tuple(cfg["data"]["size"]), c["max_dist"], c["max_angle_deg"])
+
+
 class Trainer:
     """One training run; works alone or as one rank of a DDP group."""
 
     def __init__(self, cfg: dict, out: Path, device: torch.device, data: TripletSet,
-                 rank: int = 0, world: int = 1) -> None:
-        self.cfg, self.out, self.device, self.data = cfg, out, device, data
+                 rank: int = 0, world: int = 1, cross: AlignedPairs | None = None) -> None:
+        self.cfg, self.out, self.device, self.data, self.cross = cfg, out, device, data, cross
         self.rank, self.world = rank, world
         torch.manual_seed(cfg["seed"])  # identical initial weights on every rank
         self.model = DeFeatModel(cfg).to(device)
@@ -84,6 +97,12 @@ class Trainer:
         for old in periodic[:-keep] if keep > 0 else []:
             old.unlink(missing_ok=True)
 
+    def init_weights(self, path: Path) -> None:
+        """Start from another run's network weights (fresh optimiser and schedule: fine-tuning)."""
+        ck = load_checkpoint(path, map_location=self.device)
+        check_compatible(ck["config"], self.cfg, path)
+        load_model_state(self.module, ck["model"], path)
+
     def resume(self, path: Path) -> None:
         ck = load_checkpoint(path, map_location=self.device)
         check_compatible(ck["config"], self.cfg, path)
@@ -106,13 +125,24 @@ class Trainer:
                                    step_generator(seed, step, 2 + self.rank))
         return {k: v.to(self.device, non_blocking=True) for k, v in b.items()}
 
+    def cross_batch(self, step: int) -> dict[str, torch.Tensor] | None:
+        """This rank's aligned pairs of ``step`` (a pure function of seed and step), or None."""
+        if self.cross is None:
+            return None
+        B, seed = self.cfg["cross_domain"]["batch_size"], self.cfg["seed"]
+        ids = batch_indices(len(self.cross), B * self.world, step, seed + 1)
+        swap = torch.rand(B * self.world, generator=step_generator(seed, step, 50)) < 0.5
+        mine = slice(self.rank * B, (self.rank + 1) * B)
+        b = self.cross.batch(ids[mine], swap[mine])
+        return {k: v.to(self.device, non_blocking=True) for k, v in b.items()}
+
     def train_step(self) -> dict[str, float] | None:
         """Run one optimiser step; returns the logged terms, or None when the loss was not finite."""
         b = self.batch(self.step)
         g = step_generator(self.cfg["seed"], self.step, 100 + self.rank)
         amp = self.cfg["train"]["amp"] and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-            out = self.model(b["images"], b["K"], b["net_in"], generator=g)
+            out = self.model(b["images"], b["K"], b["net_in"], generator=g, cross=self.cross_batch(self.step))
         loss = out["loss"].float()
         finite = torch.isfinite(loss).float()
         if self.world > 1:  # every rank must agree to skip, or DDP would deadlock
@@ -220,15 +250,19 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         data = build_data(cfg, args.data_root)
-        trainer = Trainer(cfg, out, device, data, rank, world)
+        cross = build_cross(cfg, args.data_root)
+        trainer = Trainer(cfg, out, device, data, rank, world, cross)
         last = out / "checkpoints" / "last.pt"
         if args.resume:
             if not last.exists():
                 raise CheckpointError(f"--resume: no checkpoint at {last} (start without --resume)")
             trainer.resume(last)
+        elif cfg["train"]["init_from"]:
+            trainer.init_weights(Path(cfg["train"]["init_from"]))
         if rank == 0:
             record = {"version": __version__, "config": cfg, "command": sys.argv, "world_size": world,
-                      "device": str(device), "triplets": len(data), "started_step": trainer.step}
+                      "device": str(device), "triplets": len(data), "started_step": trainer.step,
+                      "cross_domain_pairs": 0 if cross is None else len(cross)}
             (out / "run.json").write_text(json.dumps(record, indent=2))
             print(f"training on {len(data)} triplets at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
                   f"{world} process(es) on {device}; writing {out}", file=sys.stderr)

@@ -108,3 +108,15 @@ def mine_negatives(targets: torch.Tensor, H: int, W: int, n: int, mode: str = "g
     neg = torch.cat([p[0] for p in parts], dim=2)
     valid = torch.cat([p[1] for p in parts], dim=2)
     return neg, valid
+
+
+def sample_positives(admissible: torch.Tensor, max_n: int,
+                     generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Up to ``max_n`` random True entries per row of (B, N) -> indices (B, P), valid (B, P)."""
+    B, N = admissible.shape
+    device = generator.device if generator is not None else admissible.device
+    keys = torch.rand((B, N), generator=generator, device=device).to(admissible.device)
+    keys = torch.where(admissible, keys, torch.full_like(keys, 2.0))  # inadmissible sort last
+    P = min(max_n, N)
+    order = keys.topk(P, dim=1, largest=False).indices
+    return order, admissible.gather(1, order)

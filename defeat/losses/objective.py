@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from ..geometry import bilinear_sample, correspondence_map, disp_to_depth, pixel_grid
 from .contrastive import pixelwise_contrastive
 from .masking import automask, min_reprojection
-from .mining import mine_negatives
+from .mining import mine_negatives, sample_positives
 from .photometric import psi
 from .smoothness import edge_aware_smoothness
 
@@ -113,18 +113,6 @@ def _warp_scale(images, disp, poses, K, cfg, identity, generator):
     return photo, corr, index, mask
 
 
-def _sample_positives(admissible: torch.Tensor, max_n: int,
-                      generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Up to ``max_n`` random True entries per row of (B, N) -> indices (B, P), valid (B, P)."""
-    B, N = admissible.shape
-    device = generator.device if generator is not None else admissible.device
-    keys = torch.rand((B, N), generator=generator, device=device).to(admissible.device)
-    keys = torch.where(admissible, keys, torch.full_like(keys, 2.0))  # inadmissible sort last
-    P = min(max_n, N)
-    order = keys.topk(P, dim=1, largest=False).indices
-    return order, admissible.gather(1, order)
-
-
 def _contrastive(feats, corr, index, mask, cfg, generator):
     f_t = feats[0]
     B, _, H, W = f_t.shape
@@ -135,7 +123,7 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
         admissible = mask & valid
         if index is not None:
             admissible = admissible & (index == i)
-        order, pos_valid = _sample_positives(admissible.reshape(B, H * W), cfg.max_positives, generator)
+        order, pos_valid = sample_positives(admissible.reshape(B, H * W), cfg.max_positives, generator)
         src_pix = src.gather(1, order[..., None].expand(-1, -1, 2))
         tgt_pix = pix.detach().reshape(B, H * W, 2).gather(1, order[..., None].expand(-1, -1, 2))
         neg_pix, neg_valid = mine_negatives(tgt_pix, H, W, cfg.n_negatives, cfg.mining, generator,

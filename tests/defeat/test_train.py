@@ -85,6 +85,26 @@ def test_no_feat_ablation_trains(tmp_path, data_root):
     assert not any(k.startswith("nets.feat.") for k in _state(out / "checkpoints" / "last.pt")["model"])
 
 
+def test_cross_domain_term_trains_from_an_initial_checkpoint(straight_run, tmp_path, data_root):
+    from defeat.data.synthetic import generate
+
+    runs = [str(generate(tmp_path / c, 6, c, seed=3, size=(64, 192))) for c in ("day", "night")]
+    out = tmp_path / "cross"
+    init = straight_run / "checkpoints" / "last.pt"
+    extra = ["cross_domain.weight=1.0", f"cross_domain.runs=[[{runs[0]}, {runs[1]}]]", "cross_domain.max_positives=200",
+             f"train.init_from={init}", "train.lr=0.0"]
+    assert main(_args(out, data_root, 2, *extra)) == 0
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["cross_domain"] > 0 and r["cross_domain"] == r["cross_domain"] for r in rows)
+    assert json.loads((out / "run.json").read_text())["cross_domain_pairs"] > 0
+    a, b = _state(init)["model"], _state(out / "checkpoints" / "last.pt")["model"]
+    weights = [k for k in a if "running_" not in k and "num_batches" not in k]  # batch-norm statistics move
+    assert len(weights) > 50
+    for k in weights:  # lr 0: the run holds exactly the weights it started from
+        assert torch.equal(a[k], b[k]), k
+    assert main(_args(tmp_path / "bad", data_root, 1, "cross_domain.weight=1.0")) == 2  # no runs given
+
+
 def test_torchrun_two_cpu_processes(tmp_path, data_root):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29571",
