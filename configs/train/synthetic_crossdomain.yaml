@@ -27,4 +27,4 @@ cross_domain:
   runs: [[synthetic_day_town1, synthetic_night_town1]]
   batch_size: 4
   max_positives: 3000
-  margin: 0.5
+  margin: 1.0               # wider than the self-supervised term's 0.5: day/night negatives must be pushed further
