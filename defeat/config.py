@@ -66,6 +66,8 @@ DEFAULTS: dict[str, Any] = {
         "grad_clip": 0.0,            # 0: off
         "max_bad_steps": 20,         # consecutive non-finite losses before the run stops
         "init_from": None,           # checkpoint whose network weights start the run (fine-tuning)
+        "objective": "full",         # full: the paper's losses (+ cross_domain if weighted) | cross_domain:
+                                     #   FeatNet alone on the cross-domain term, DispNet and PoseNet untouched
     },
     # Cross-domain consistency (the paper's proposed future work, section 5): eq. 7-8 between aligned
     # frames of two runs of one place, from their ground-truth depth and poses (defeat.losses.cross_domain).
@@ -79,6 +81,7 @@ DEFAULTS: dict[str, Any] = {
         "max_angle_deg": 15.0,       # ... and whose optical axes are this close
         "depth_tol": 0.05,           # relative depth agreement that marks a correspondence visible
         "max_depth": 60.0,
+        "within_gap": 0,             # > 0: also pair frames this far apart within each run (same condition)
     },
 }
 
@@ -147,6 +150,10 @@ def validate(cfg: dict) -> dict:
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")
     if any(not isinstance(r, list) or len(r) != 2 or not all(isinstance(x, str) for x in r) for r in xd["runs"]):
         raise ConfigError(f"config key 'cross_domain.runs' must be a list of [run_a, run_b] name pairs, got {xd['runs']!r}")
+    if out["train"]["objective"] not in ("full", "cross_domain"):
+        raise ConfigError(f"config key 'train.objective' must be full or cross_domain, got {out['train']['objective']!r}")
+    if out["train"]["objective"] == "cross_domain" and xd["weight"] <= 0:
+        raise ConfigError("train.objective=cross_domain trains only the cross-domain term: set cross_domain.weight > 0")
     if xd["weight"] > 0 and not out["model"]["use_features"]:
         raise ConfigError("cross_domain.weight > 0 trains FeatNet: it needs model.use_features=true")
     if out["loss"]["mining"] not in ("global", "local", "global+local"):

@@ -49,7 +49,7 @@ class DeFeatModel(nn.Module):
         axisangle, translation = self.nets["pose"](src, dst)
         return pose_vec_to_mat(axisangle, translation)
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, net_in: torch.Tensor | None = None,
+    def forward(self, images: torch.Tensor | None, K: torch.Tensor | None, net_in: torch.Tensor | None = None,
                 generator: torch.Generator | None = None,
                 cross: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Loss terms of a batch of triplets.
@@ -59,11 +59,17 @@ class DeFeatModel(nn.Module):
             K: (B, 3, 3) intrinsics at (h, w).
             net_in: (B, 3, 3, h, w) augmented copies fed to the networks (defaults to ``images``).
             cross: a batch of :meth:`defeat.data.aligned.AlignedPairs.batch` for the cross-domain term
-                (its weight is ``cross_domain.weight``), or None.
+                (its weight is ``cross_domain.weight``), or None. With ``images`` None only this term is
+                computed (``train.objective: cross_domain``).
         Returns:
             the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...), with
             "cross_domain" (unweighted) when ``cross`` is given.
         """
+        if images is None:
+            if cross is None:
+                raise ValueError("DeFeatModel.forward needs training triplets, aligned pairs, or both")
+            c = self.cross_domain(cross, generator)
+            return {"cross_domain": c, "loss": self.cross_cfg["weight"] * c}
         net_in = images if net_in is None else net_in
         B = images.shape[0]
         frames = {k: images[:, i] for i, k in enumerate((-1, 0, 1))}

@@ -33,10 +33,13 @@ from .model import DeFeatModel
 TERMS = ("photo", "smooth", "feat_warp", "contrastive", "cross_domain")
 
 
-def build_data(cfg: dict, data_root: str | None) -> TripletSet:
-    """Open every configured sequence through the registry and cache its triplets."""
+def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
+    """Open every configured sequence through the registry and cache its triplets (None: the
+    cross-domain objective, which uses no triplets)."""
     from .data.registry import open_sequence
 
+    if cfg["train"]["objective"] == "cross_domain":
+        return None
     d = cfg["data"]
     seqs = []
     for name in d["sequences"]:
@@ -57,24 +60,28 @@ def build_cross(cfg: dict, data_root: str | None) -> AlignedPairs | None:
         return None
     root = data_root or cfg["data"]["data_root"]
     runs = [(open_sequence(a, data_root=root), open_sequence(b, data_root=root)) for a, b in c["runs"]]
-    return AlignedPairs(runs, tuple(cfg["data"]["size"]), c["max_dist"], c["max_angle_deg"])
+    return AlignedPairs(runs, tuple(cfg["data"]["size"]), c["max_dist"], c["max_angle_deg"], c["within_gap"])
 
 
 class Trainer:
     """One training run; works alone or as one rank of a DDP group."""
 
-    def __init__(self, cfg: dict, out: Path, device: torch.device, data: TripletSet,
+    def __init__(self, cfg: dict, out: Path, device: torch.device, data: TripletSet | None,
                  rank: int = 0, world: int = 1, cross: AlignedPairs | None = None) -> None:
         self.cfg, self.out, self.device, self.data, self.cross = cfg, out, device, data, cross
         self.rank, self.world = rank, world
         torch.manual_seed(cfg["seed"])  # identical initial weights on every rank
         self.model = DeFeatModel(cfg).to(device)
         self.module = self.model
+        if cfg["train"]["objective"] == "cross_domain":  # FeatNet alone: depth and pose stay as loaded
+            for name in ("disp", "pose"):
+                self.module.nets[name].requires_grad_(False).eval()
         if world > 1:
             ids = [device.index] if device.type == "cuda" else None
             self.model = torch.nn.parallel.DistributedDataParallel(self.module, device_ids=ids)
         t = cfg["train"]
-        self.opt = torch.optim.Adam(self.module.parameters(), lr=t["lr"], weight_decay=t["weight_decay"])
+        trainable = [p for p in self.module.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(trainable, lr=t["lr"], weight_decay=t["weight_decay"])
         step_size = t["lr_decay_steps"] or 10**12
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=step_size, gamma=t["lr_decay"])
         self.step = 0
@@ -138,7 +145,7 @@ class Trainer:
 
     def train_step(self) -> dict[str, float] | None:
         """Run one optimiser step; returns the logged terms, or None when the loss was not finite."""
-        b = self.batch(self.step)
+        b = self.batch(self.step) if self.data is not None else {"images": None, "K": None, "net_in": None}
         g = step_generator(self.cfg["seed"], self.step, 100 + self.rank)
         amp = self.cfg["train"]["amp"] and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
@@ -154,7 +161,7 @@ class Trainer:
         loss.backward()
         clip = self.cfg["train"]["grad_clip"]
         if clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.module.parameters(), clip)
+            torch.nn.utils.clip_grad_norm_([p for p in self.module.parameters() if p.requires_grad], clip)
         self.opt.step()
         self.sched.step()
         self.bad_steps = 0
@@ -261,10 +268,11 @@ def main(argv: list[str] | None = None) -> int:
             trainer.init_weights(Path(cfg["train"]["init_from"]))
         if rank == 0:
             record = {"version": __version__, "config": cfg, "command": sys.argv, "world_size": world,
-                      "device": str(device), "triplets": len(data), "started_step": trainer.step,
+                      "device": str(device), "triplets": 0 if data is None else len(data), "started_step": trainer.step,
                       "cross_domain_pairs": 0 if cross is None else len(cross)}
             (out / "run.json").write_text(json.dumps(record, indent=2))
-            print(f"training on {len(data)} triplets at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
+            what = f"{len(data)} triplets" if data is not None else f"{len(cross)} aligned pairs (FeatNet only)"
+            print(f"training on {what} at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
                   f"{world} process(es) on {device}; writing {out}", file=sys.stderr)
         trainer.run(cfg["train"]["max_steps"])
         if rank == 0:

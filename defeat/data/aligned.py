@@ -3,8 +3,10 @@
 Both runs need ground-truth poses in one world frame and depth for every frame: the synthetic
 world's day and night renders of one town have both. Each frame of run a is paired with the frame
 of run b nearest to it (camera centres at most ``max_dist`` apart, viewing directions at most
-``max_angle_deg``); frames without such a partner are left out. Frames are decoded and resized
-once and kept in memory, as :class:`~defeat.data.triplets.TripletSet` does.
+``max_angle_deg``); frames without such a partner are left out. With ``within_gap`` > 0, frames
+``gap`` apart within each run are paired too (same condition, so the features stay discriminative
+within one condition while they learn to agree across two). Frames are decoded and resized once and
+kept in memory, as :class:`~defeat.data.triplets.TripletSet` does.
 """
 from __future__ import annotations
 
@@ -49,10 +51,11 @@ class AlignedPairs:
         size: (h, w) network input size.
         max_dist: largest camera-centre distance of a pair (the poses' units).
         max_angle_deg: largest angle between the pair's optical axes.
+        within_gap: also pair frames ``(i, i + within_gap)`` of each run (0: cross-run pairs only).
     """
 
     def __init__(self, runs: Seq[tuple[Sequence, Sequence]], size: tuple[int, int], max_dist: float = 3.0,
-                 max_angle_deg: float = 15.0) -> None:
+                 max_angle_deg: float = 15.0, within_gap: int = 0) -> None:
         self.size = (int(size[0]), int(size[1]))
         self.items: list[dict[str, torch.Tensor]] = []
         for a, b in runs:
@@ -68,14 +71,20 @@ class AlignedPairs:
             if not pairs:
                 raise DatasetError(b.root, f"no frame of {b.name} lies within {max_dist} and {max_angle_deg} deg "
                                            f"of a frame of {a.name}", "pair two runs of the same route")
-            ia, ib = [p[0] for p in pairs], [p[1] for p in pairs]
-            img_a, dep_a = _frames(a, ia, self.size)
-            img_b, dep_b = _frames(b, ib, self.size)
-            T = np.stack([np.linalg.inv(b.poses[j]) @ a.poses[i] for i, j in pairs])
-            K = torch.from_numpy(scale_intrinsics(a.K, a.size, self.size)).float()
-            for n in range(len(pairs)):
-                self.items.append({"image_a": img_a[n], "image_b": img_b[n], "depth_a": dep_a[n], "depth_b": dep_b[n],
-                                   "T_b_a": torch.from_numpy(T[n]).float(), "K": K})
+            self._add(a, b, pairs)
+            if within_gap > 0:
+                for seq in (a, b):
+                    self._add(seq, seq, [(i, i + within_gap) for i in range(len(seq) - within_gap)])
+
+    def _add(self, a: Sequence, b: Sequence, pairs: list[tuple[int, int]]) -> None:
+        ia, ib = [p[0] for p in pairs], [p[1] for p in pairs]
+        img_a, dep_a = _frames(a, ia, self.size)
+        img_b, dep_b = _frames(b, ib, self.size)
+        T = np.stack([np.linalg.inv(b.poses[j]) @ a.poses[i] for i, j in pairs])
+        K = torch.from_numpy(scale_intrinsics(a.K, a.size, self.size)).float()
+        for n in range(len(pairs)):
+            self.items.append({"image_a": img_a[n], "image_b": img_b[n], "depth_a": dep_a[n], "depth_b": dep_b[n],
+                               "T_b_a": torch.from_numpy(T[n]).float(), "K": K})
 
     def __len__(self) -> int:
         return len(self.items)

@@ -105,6 +105,24 @@ def test_cross_domain_term_trains_from_an_initial_checkpoint(straight_run, tmp_p
     assert main(_args(tmp_path / "bad", data_root, 1, "cross_domain.weight=1.0")) == 2  # no runs given
 
 
+def test_cross_domain_objective_trains_featnet_alone(straight_run, tmp_path, data_root):
+    from defeat.data.synthetic import generate
+
+    runs = [str(generate(tmp_path / c, 6, c, seed=3, size=(64, 192))) for c in ("day", "night")]
+    out = tmp_path / "featnet"
+    init = straight_run / "checkpoints" / "last.pt"
+    extra = ["train.objective=cross_domain", "cross_domain.weight=1.0", f"cross_domain.runs=[[{runs[0]}, {runs[1]}]]",
+             "cross_domain.max_positives=200", "cross_domain.within_gap=2", f"train.init_from={init}"]
+    assert main(_args(out, data_root, 2, *extra)) == 0
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2] and all("photo" not in r and r["cross_domain"] > 0 for r in rows)
+    a, b = _state(init)["model"], _state(out / "checkpoints" / "last.pt")["model"]
+    frozen = [k for k in a if k.startswith(("nets.disp.", "nets.pose."))]
+    assert frozen and all(torch.equal(a[k], b[k]) for k in frozen)  # buffers included: never run
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("nets.feat."))
+    assert main(_args(tmp_path / "bad", data_root, 1, "train.objective=cross_domain")) == 2  # no weight
+
+
 def test_torchrun_two_cpu_processes(tmp_path, data_root):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29571",

@@ -64,6 +64,18 @@ def test_pairs_carry_relative_pose_and_swap_inverts_it(town):
     assert torch.equal(b["image_a"][1], plain["image_b"][0]) and torch.equal(b["depth_b"][1], plain["depth_a"][0])
 
 
+def test_within_run_pairs_are_added_with_their_relative_pose(town):
+    day, night = town["day"], town["night"]
+    cross = len(nearest_partners(day.poses, night.poses, 3.0, 15.0))
+    pairs = AlignedPairs([(day, night)], (32, 96), within_gap=2)
+    assert len(pairs) == cross + (len(day) - 2) + (len(night) - 2)
+    b = pairs.batch([cross, len(pairs) - 1])  # first within-day pair (0, 2), last within-night pair
+    np.testing.assert_allclose(b["T_b_a"][0].double().numpy(), np.linalg.inv(day.poses[2]) @ day.poses[0], atol=1e-5)
+    n = len(night)
+    np.testing.assert_allclose(b["T_b_a"][1].double().numpy(), np.linalg.inv(night.poses[n - 1]) @ night.poses[n - 3],
+                               atol=1e-5)
+
+
 def test_ground_truth_correspondences_of_the_two_runs_mostly_agree(town):
     """Day and night share the town's geometry: most pixels of a pair see the same surface."""
     pairs = AlignedPairs([(town["day"], town["night"])], (32, 96))
