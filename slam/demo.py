@@ -1,6 +1,6 @@
 """The main job on the embedded default: a synthetic day run, then the night run relocalised in it.
 
-    python -m slam.demo [--out runs/slam_demo] [--checkpoint defeat/assets/demo.pt] [--max-frames N]
+    python -m slam.demo [--out runs/slam_demo] [--checkpoint defeat/assets/demo_xdomain.pt] [--max-frames N]
 
 Renders the synthetic town by day and by night on first use (cached), maps the day run,
 then tracks the night run against the saved day session so that it lands in the day

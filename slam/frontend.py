@@ -70,10 +70,14 @@ class DeFeatSource(FeatureSource):
         return self.predictor.relative_pose(src.contiguous(), dst.contiguous())
 
 
+DEFAULT_CHECKPOINTS = ("demo_xdomain.pt", "demo.pt")  # under defeat/assets, first present wins
+
+
 def default_checkpoint() -> Optional[Path]:
-    """``defeat/assets/demo.pt`` when the repository ships one."""
-    p = Path(__file__).resolve().parents[1] / "defeat" / "assets" / "demo.pt"
-    return p if p.is_file() else None
+    """The shipped model: ``defeat/assets/demo_xdomain.pt`` (demo.pt with FeatNet fine-tuned on the
+    cross-domain term, configs/train/synthetic_crossdomain.yaml), else ``demo.pt``; None without either."""
+    assets = Path(__file__).resolve().parents[1] / "defeat" / "assets"
+    return next((assets / n for n in DEFAULT_CHECKPOINTS if (assets / n).is_file()), None)
 
 
 def load_predictor(checkpoint: Optional[str | Path], device: str = "auto"):
@@ -93,7 +97,7 @@ def build_source(kind: str, cfg: dict, predictor=None) -> FeatureSource:
         if predictor is None:
             raise ValueError("the defeat front end needs a checkpoint: train one with `python -m defeat.train "
                              "--config configs/train/kitti07.yaml` (or synthetic_*.yaml) and pass --checkpoint PATH "
-                             "(defeat/assets/demo.pt is used when present), or use --frontend orb|sift")
+                             "(defeat/assets/demo_xdomain.pt or demo.pt is used when present), or use --frontend orb|sift")
         return DeFeatSource(predictor, cfg["keypoints"])
     if kind in ("orb", "sift"):
         c = cfg["classical"]

@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m slam.run", description=__doc__.split("\n")[0])
     p.add_argument("--sequence", default="synthetic_night", help="registry name or folder (default synthetic_night)")
     p.add_argument("--data-root", default=None, help="data root (default: $DEFEAT_DATA_ROOT or configs/sequences.yaml)")
-    p.add_argument("--checkpoint", default=None, help="trained DeFeat checkpoint (default defeat/assets/demo.pt if present)")
+    p.add_argument("--checkpoint", default=None, help="trained DeFeat checkpoint (default defeat/assets/demo_xdomain.pt, else demo.pt)")
     p.add_argument("--frontend", choices=["defeat", "orb", "sift"], default=None,
                    help="front end (default: the config's frontend.kind)")
     p.add_argument("--reference", default=None, help="output folder of an earlier run to localise against")
@@ -191,7 +191,7 @@ def _main(args) -> int:
         predictor = load_predictor(checkpoint, cfg["frontend"]["device"])
     elif frontend == "defeat":
         raise ValueError("the defeat front end needs a trained checkpoint and none was given "
-                         "(defeat/assets/demo.pt does not exist): train one with "
+                         "(defeat/assets/demo_xdomain.pt and demo.pt do not exist): train one with "
                          "`python -m defeat.train --config configs/train/kitti07.yaml` and pass --checkpoint PATH, "
                          "or run a classical front end with --frontend orb|sift")
     source = build_source(frontend, cfg["frontend"], predictor)
