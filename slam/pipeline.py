@@ -36,6 +36,7 @@ class RunResult:
 
     poses: np.ndarray                    # (N, 4, 4) every processed frame, after the final optimisation
     poses_frontend: np.ndarray           # (N, 4, 4) as tracked, before the back end moved keyframes
+    poses_graph: np.ndarray              # (N, 4, 4) after the pose graph, before the global adjustment
     timestamps: np.ndarray               # (N,)
     keyframes: list[Keyframe]
     kf_poses: dict[int, np.ndarray]
@@ -52,7 +53,6 @@ class RunResult:
     relocalised: bool = False
     frame_seconds: list[float] = field(default_factory=list)  # wall time per frame (chunked network time shared)
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
-    poses_graph: Optional[np.ndarray] = None  # (N, 4, 4) after the pose graph, before the global adjustment
 
 
 def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
@@ -285,8 +285,6 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     live_after = _global_adjust(tracker, bk, cfg, K, after)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0
-    for k, kf in tracker.keyframes.items():
-        kf.T_world_cam = live_after[k]
     return RunResult(
         poses=poses, poses_frontend=frontend_poses, poses_graph=graph_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
         keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=live_after,

@@ -91,7 +91,7 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
             detailed = _evaluate(gt, res.poses)
             m = {align: r.metrics for align, r in detailed.items()}
             m_fe = _metrics(gt, res.poses_frontend)
-            m_pg = _metrics(gt, res.poses_graph) if res.poses_graph is not None else m_fe
+            m_pg = _metrics(gt, res.poses_graph)
         except ValueError as e:  # e.g. a degenerate (straight, too short) path cannot be Sim(3)-aligned
             log.warning("no trajectory metrics: %s", e)
             metrics.update(ate_sim3=None, ate_se3=None, eval_error=str(e))
