@@ -80,8 +80,8 @@ class Trainer:
             ids = [device.index] if device.type == "cuda" else None
             self.model = torch.nn.parallel.DistributedDataParallel(self.module, device_ids=ids)
         t = cfg["train"]
-        trainable = [p for p in self.module.parameters() if p.requires_grad]
-        self.opt = torch.optim.Adam(trainable, lr=t["lr"], weight_decay=t["weight_decay"])
+        self.trainable = [p for p in self.module.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(self.trainable, lr=t["lr"], weight_decay=t["weight_decay"])
         step_size = t["lr_decay_steps"] or 10**12
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=step_size, gamma=t["lr_decay"])
         self.step = 0
@@ -161,7 +161,7 @@ class Trainer:
         loss.backward()
         clip = self.cfg["train"]["grad_clip"]
         if clip > 0:
-            torch.nn.utils.clip_grad_norm_([p for p in self.module.parameters() if p.requires_grad], clip)
+            torch.nn.utils.clip_grad_norm_(self.trainable, clip)
         self.opt.step()
         self.sched.step()
         self.bad_steps = 0
