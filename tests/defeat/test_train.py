@@ -85,10 +85,17 @@ def test_no_feat_ablation_trains(tmp_path, data_root):
     assert not any(k.startswith("nets.feat.") for k in _state(out / "checkpoints" / "last.pt")["model"])
 
 
-def test_cross_domain_term_trains_from_an_initial_checkpoint(straight_run, tmp_path, data_root):
+@pytest.fixture(scope="module")
+def tiny_town(tmp_path_factory):
+    """Day and night folders of one small synthetic town (aligned runs for the cross-domain term)."""
     from defeat.data.synthetic import generate
 
-    runs = [str(generate(tmp_path / c, 6, c, seed=3, size=(64, 192))) for c in ("day", "night")]
+    root = tmp_path_factory.mktemp("town")
+    return [str(generate(root / c, 6, c, seed=3, size=(64, 192))) for c in ("day", "night")]
+
+
+def test_cross_domain_term_trains_from_an_initial_checkpoint(straight_run, tiny_town, tmp_path, data_root):
+    runs = tiny_town
     out = tmp_path / "cross"
     init = straight_run / "checkpoints" / "last.pt"
     extra = ["cross_domain.weight=1.0", f"cross_domain.runs=[[{runs[0]}, {runs[1]}]]", "cross_domain.max_positives=200",
@@ -105,10 +112,8 @@ def test_cross_domain_term_trains_from_an_initial_checkpoint(straight_run, tmp_p
     assert main(_args(tmp_path / "bad", data_root, 1, "cross_domain.weight=1.0")) == 2  # no runs given
 
 
-def test_cross_domain_objective_trains_featnet_alone(straight_run, tmp_path, data_root):
-    from defeat.data.synthetic import generate
-
-    runs = [str(generate(tmp_path / c, 6, c, seed=3, size=(64, 192))) for c in ("day", "night")]
+def test_cross_domain_objective_trains_featnet_alone(straight_run, tiny_town, tmp_path, data_root):
+    runs = tiny_town
     out = tmp_path / "featnet"
     init = straight_run / "checkpoints" / "last.pt"
     extra = ["train.objective=cross_domain", "cross_domain.weight=1.0", f"cross_domain.runs=[[{runs[0]}, {runs[1]}]]",

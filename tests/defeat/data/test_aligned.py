@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from defeat.data.aligned import AlignedPairs, nearest_partners
 from defeat.data.errors import DatasetError
@@ -22,13 +23,8 @@ def town(tmp_path_factory):
 
 def _random_poses(n, rng):
     out = np.tile(np.eye(4), (n, 1, 1))
-    for k in range(n):
-        a = rng.normal(size=3) * 0.3
-        th = np.linalg.norm(a)
-        ax = a / th
-        S = np.array([[0, -ax[2], ax[1]], [ax[2], 0, -ax[0]], [-ax[1], ax[0], 0]])
-        out[k, :3, :3] = np.eye(3) + np.sin(th) * S + (1 - np.cos(th)) * S @ S
-        out[k, :3, 3] = rng.uniform(-3, 3, 3)
+    out[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(n, 3)) * 0.3).as_matrix()
+    out[:, :3, 3] = rng.uniform(-3, 3, (n, 3))
     return out
 
 
