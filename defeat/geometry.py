@@ -176,13 +176,21 @@ def correspondence_map(depth: torch.Tensor, T_tk_t: torch.Tensor,
         valid: (B, 1, H, W) bool: in front of camera t+k and inside ``[0, W-1] x [0, H-1]``,
             the region where bilinear sampling uses four real neighbours (no border clamping).
     """
+    pix, _, valid = correspondence_map_with_depth(depth, T_tk_t, K)
+    return pix, valid
+
+
+def correspondence_map_with_depth(depth: torch.Tensor, T_tk_t: torch.Tensor,
+                                  K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`correspondence_map` plus each point's depth in camera t+k, (B, 1, H, W)."""
     B, _, H, W = depth.shape
     points = backproject(depth, torch.linalg.inv(K.to(depth.dtype)))
     pix, z = project(points, K, T_tk_t)
     pix = pix.reshape(B, H, W, 2)
+    z = z.reshape(B, 1, H, W)
     u, v = pix[..., 0], pix[..., 1]
-    valid = (z.reshape(B, H, W) > _EPS_Z) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-    return pix, valid[:, None]
+    valid = (z[:, 0] > _EPS_Z) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    return pix, z, valid[:, None]
 
 
 def pixels_to_grid(pix: torch.Tensor, H: int, W: int) -> torch.Tensor:

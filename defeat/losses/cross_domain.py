@@ -8,7 +8,7 @@ relative pose and depth. The synthetic world renders exactly that (same town, da
 depth and poses in one world frame), so the same eq. 7-8 loss is applied to the pixels of a day
 frame and their correspondences in the nearest night frame.
 
-Correspondences are those of eq. 4-6 (:func:`defeat.geometry.correspondence_map`) with the
+Correspondences are those of eq. 4-6 (:func:`defeat.geometry.correspondence_map_with_depth`) with the
 ground-truth depth of frame a and ``T_b_a``, kept where frame b sees the same surface: the depth
 the point has in camera b agrees with frame b's own depth there to ``depth_tol`` (relative), which
 removes pixels occluded in b. Positives are subsampled and negatives mined as in the
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import backproject, bilinear_sample, correspondence_map, pixel_grid, project
+from ..geometry import bilinear_sample, correspondence_map_with_depth, pixel_grid
 from .contrastive import ContrastiveTerms, pixelwise_contrastive
 from .mining import mine_negatives, sample_positives
 
@@ -42,10 +42,7 @@ def aligned_correspondences(depth_a: torch.Tensor, depth_b: torch.Tensor, T_b_a:
     if depth_a.shape != depth_b.shape or depth_a.ndim != 4 or depth_a.shape[1] != 1:
         raise ValueError(f"depth_a and depth_b must both be (B, 1, H, W), got {tuple(depth_a.shape)} "
                          f"and {tuple(depth_b.shape)}")
-    B, _, H, W = depth_a.shape
-    pix, valid = correspondence_map(depth_a, T_b_a, K)
-    _, z_b = project(backproject(depth_a, torch.linalg.inv(K.to(depth_a.dtype))), K, T_b_a)
-    z_b = z_b.reshape(B, 1, H, W)
+    pix, z_b, valid = correspondence_map_with_depth(depth_a, T_b_a, K)
     seen = bilinear_sample(depth_b, pix)
     ok_a = (depth_a > 0) & (depth_a <= max_depth)
     visible = (seen > 0) & ((z_b - seen).abs() <= depth_tol * seen)
