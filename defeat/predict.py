@@ -45,6 +45,7 @@ class DeFeatPredictor:
         self.model = model.to(device).eval()
         self.device = device
         self.source = source
+        self._run_size: tuple[int, int] | None = None
 
     @classmethod
     def from_config(cls, cfg: dict, seed: int = 0, device: str = "cpu") -> "DeFeatPredictor":
@@ -62,9 +63,30 @@ class DeFeatPredictor:
         return cls(ck["config"], model, dev, source=str(path))
 
     @property
-    def input_size(self) -> tuple[int, int]:
+    def trained_size(self) -> tuple[int, int]:
+        """(h, w) the networks were trained at (the checkpoint's ``data.size``)."""
         h, w = self.cfg["data"]["size"]
         return int(h), int(w)
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(h, w) DispNet and FeatNet run at: the trained size unless :meth:`set_input_size` chose another."""
+        return self._run_size or self.trained_size
+
+    def set_input_size(self, size: tuple[int, int] | None) -> None:
+        """Run DispNet and FeatNet at ``size`` (h, w), both multiples of 32; None: the trained size.
+
+        Both are fully convolutional, so a larger input gives a finer descriptor map (more exact
+        matches) at about (h w) / (trained h w) times the cost. PoseNet stays at the trained size:
+        its pose comes from image motion in pixels, which a new size would rescale.
+        """
+        if size is None:
+            self._run_size = None
+            return
+        h, w = (int(v) for v in size)
+        if h <= 0 or w <= 0 or h % 32 or w % 32:
+            raise ValueError(f"network input size must be two positive multiples of 32 (the encoder's stride), got {size}")
+        self._run_size = (h, w)
 
     @property
     def has_features(self) -> bool:
@@ -74,27 +96,34 @@ class DeFeatPredictor:
     def feat_dims(self) -> int:
         return int(self.cfg["model"]["feat_dims"]) if self.has_features else 0
 
-    def _prepare(self, images: torch.Tensor) -> torch.Tensor:
+    def _prepare(self, images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         x = images.to(self.device, torch.float32)
-        if tuple(x.shape[-2:]) != self.input_size:
-            x = F.interpolate(x, size=self.input_size, mode="area")
+        if tuple(x.shape[-2:]) != tuple(size):
+            x = F.interpolate(x, size=tuple(size), mode="area")
         return x
 
     @torch.inference_mode()
     def depth_and_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(B, 3, H, W) in [0, 1] -> depth (B, 1, h, w) and unit descriptors (B, n, h, w) or None."""
-        x = self._prepare(images)
+        x = self._prepare(images, self.input_size)
         m = self.cfg["model"]
         _, depth = disp_to_depth(self.model.nets["disp"](x)[0], m["min_depth"], m["max_depth"])
         feats = self.model.nets["feat"](x) if self.has_features else None
         return depth.cpu(), None if feats is None else feats.cpu()
 
     @torch.inference_mode()
+    def features(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> FeatNet's unit descriptors (B, n, h, w) at ``size`` (default: :attr:`input_size`)."""
+        if not self.has_features:
+            raise ValueError(f"checkpoint {self.source!r} has no FeatNet (model.use_features: false)")
+        return self.model.nets["feat"](self._prepare(images, tuple(size or self.input_size))).cpu()
+
+    @torch.inference_mode()
     def relative_pose(self, src: torch.Tensor, dst: torch.Tensor) -> np.ndarray:
         """PoseNet prior: (B, 3, H, W) x 2 -> (B, 4, 4) float64 ``T_dst_src``."""
-        T = self.model.pose(self._prepare(src), self._prepare(dst))
+        T = self.model.pose(self._prepare(src, self.trained_size), self._prepare(dst, self.trained_size))
         return T.double().cpu().numpy()
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .geometry_est import sample_map
 from .keypoints import contrast_normalise, select_spread, to_gray_u8
-from .types import FrameFeatures
+from .types import FrameFeatures, Keyframe
 
 
 class FeatureSource:
@@ -37,6 +37,10 @@ class FeatureSource:
     def prior(self, ref_image: np.ndarray, images: list[np.ndarray]) -> Optional[np.ndarray]:
         """(B, 4, 4) ``T_cur_ref`` priors of ``images`` relative to ``ref_image``, or None."""
         return None
+
+    def describe_places(self, keyframes: list[Keyframe]) -> None:
+        """Give new keyframes what place recognition needs beyond the tracking features (in place);
+        by default nothing: the tracking descriptors serve."""
 
 
 def _learned_depth(predictor, images: list[np.ndarray]) -> tuple[list[np.ndarray], Optional[list[np.ndarray]]]:

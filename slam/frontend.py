@@ -16,7 +16,8 @@ import torch
 from .classical import ClassicalSource, FeatureSource, _learned_depth
 from .geometry_est import sample_map
 from .keypoints import detect, sample_descriptors
-from .types import FrameFeatures
+from .place import dense_global_descriptor
+from .types import FrameFeatures, Keyframe
 
 
 class DeFeatSource(FeatureSource):
@@ -59,6 +60,22 @@ class DeFeatSource(FeatureSource):
                                      kp_depth=sample_map(depth, kp).astype(np.float32)))
         return out
 
+    def describe_places(self, keyframes: list[Keyframe]) -> None:
+        """When the networks run above their trained size, FeatNet is run once more at the trained
+        size on each new keyframe: its keypoints get ``place_desc`` from that map and the keyframe
+        its global descriptor. Why: the cross-condition training (losses/cross_domain.py) ties day
+        and night descriptors together at the trained size; at twice the size the fine map tracks
+        better but no night keyframe verified against a day one (0 of 665 candidates, demo town)."""
+        p = self.predictor
+        todo = [kf for kf in keyframes if kf.feats.place_desc is None and kf.image is not None]
+        if p.input_size == p.trained_size or not todo:
+            return
+        x = torch.from_numpy(np.stack([np.asarray(kf.image, np.float32) / 255.0 for kf in todo]))
+        dense = p.features(x.permute(0, 3, 1, 2).contiguous(), p.trained_size).numpy().astype(np.float32)
+        for kf, d in zip(todo, dense):
+            kf.feats.place_desc = sample_descriptors(d, kf.feats.keypoints, size=kf.image.shape[:2])
+            kf.feats.global_desc = dense_global_descriptor(d)
+
     def prior(self, ref_image: np.ndarray, images: list[np.ndarray]) -> Optional[np.ndarray]:
         """(B, 4, 4) PoseNet ``T_cur_ref`` for each image, one batched call."""
         if not images:
@@ -80,15 +97,19 @@ def default_checkpoint() -> Optional[Path]:
     return next((assets / n for n in DEFAULT_CHECKPOINTS if (assets / n).is_file()), None)
 
 
-def load_predictor(checkpoint: Optional[str | Path], device: str = "auto"):
-    """DeFeatPredictor from ``checkpoint``; ValueError naming the file when it cannot be used."""
+def load_predictor(checkpoint: Optional[str | Path], device: str = "auto",
+                   net_size: Optional[tuple[int, int]] = None):
+    """DeFeatPredictor from ``checkpoint``, its depth and descriptor networks run at ``net_size``
+    (None: the trained size); ValueError naming the file when it cannot be used."""
     from defeat.predict import DeFeatPredictor
 
     path = Path(checkpoint)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} not found: train one with `python -m defeat.train "
                                 f"--config configs/train/kitti07.yaml` or pass --checkpoint PATH")
-    return DeFeatPredictor.from_checkpoint(path, device=device)
+    pred = DeFeatPredictor.from_checkpoint(path, device=device)
+    pred.set_input_size(None if net_size is None else tuple(net_size))
+    return pred
 
 
 def build_source(kind: str, cfg: dict, predictor=None) -> FeatureSource:

@@ -41,6 +41,13 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
             + (1 - a) * b * vals[v1, u0] + a * b * vals[v1, u1])
 
 
+# pycolmap's default of 100000 samples is for offline reconstruction: per frame, with the inlier
+# ratios of the learned front end at 192x640 (often < 20 % at 1 px), the essential matrix took
+# 0.31 s a call, half the run. 20000 samples find a 20 %-inlier model with 99.8 % chance, and left
+# the classical runs unchanged to the last digit (SIFT night, seeds 0 and 2); 5000 did not.
+RANSAC_MAX_TRIALS = 20000
+
+
 def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:
     """Depth per keypoint: ``depth_ref`` is an (h, w) map (sampled bilinearly) or already (N,)."""
     d = np.asarray(depth_ref)
@@ -166,7 +173,8 @@ def parallax_deg(T_cur_ref: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
 
 def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_ref: Optional[np.ndarray] = None,
                    max_error_px: float = 1.0, hw: Optional[tuple[int, int]] = None, min_inliers: int = 12,
-                   seed: int = 0, min_parallax_deg: float = 0.3) -> Optional[tuple[np.ndarray, np.ndarray]]:
+                   seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS
+                   ) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Relative pose from the essential matrix; translation scaled by the reference depth.
 
     The essential matrix fixes translation only up to scale. The inliers are triangulated with
@@ -180,6 +188,7 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
         depth_ref: (h, w) depth map or (N,) keypoint depths of the reference, or None.
         max_error_px: RANSAC threshold (pixels).
         min_parallax_deg: points triangulated with less parallax do not vote on the scale.
+        max_trials: RANSAC gives up after this many samples (see ``RANSAC_MAX_TRIALS``).
 
     Returns:
         (T_cur_ref (4, 4), inlier mask (N,)) or None (too few inliers, or no usable scale).
@@ -194,6 +203,7 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
     opts.max_error = float(max_error_px)
     opts.random_seed = int(seed)
     opts.min_num_trials = 100
+    opts.max_num_trials = int(max_trials)
     res = pycolmap.estimate_essential_matrix(kp_ref, kp_cur, cam, cam, opts)
     if res is None or int(res["num_inliers"]) < min_inliers:
         return None

@@ -253,6 +253,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
                 T0 = np.eye(4)
                 if img is not None and reference is not None:
                     probe = Keyframe(-1, i, session, np.eye(4), feats[i], _u8(img), K)
+                    source.describe_places([probe])
                     T_reloc = bk.relocalise(probe)
                     if T_reloc is not None:
                         T0, relocalised = T_reloc, True
@@ -263,7 +264,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
                 tracker.skip(i, warn)
             else:
                 tracker.track(i, _u8(img), feats[i], float(seq.timestamps[i]), prior=priors.get(i))
-            _drain(tracker, bk, soft_anchor=reference is not None)
+            _drain(tracker, bk, source, soft_anchor=reference is not None)
             frame_seconds.append(shared + time.perf_counter() - t_frame)
             bar.update(1)
         el = time.perf_counter() - t0
@@ -343,12 +344,13 @@ def _u8(img: np.ndarray) -> np.ndarray:
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def _drain(tracker: Tracker, bk: _Backend, soft_anchor: bool) -> None:
+def _drain(tracker: Tracker, bk: _Backend, source: FeatureSource, soft_anchor: bool) -> None:
     """Hand the tracker's new keyframes and edges to the back end; adopt the iSAM2 estimate."""
     if not tracker.new_keyframes and not tracker.new_edges:
         return
     kfs, edges = tracker.new_keyframes, tracker.new_edges
     tracker.new_keyframes, tracker.new_edges = [], []
+    source.describe_places(kfs)
     for kf in kfs:
         bk.add_keyframe(kf, soft_anchor)
     for e in edges:

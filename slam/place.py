@@ -12,7 +12,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from slam.geometry_est import pose_pnp
+from slam.geometry_est import keypoint_depth, pose_pnp
 from slam.types import Keyframe
 
 _BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).astype(np.float32)  # (256, 8)
@@ -151,6 +151,18 @@ def _default_matcher() -> Callable:
     return match
 
 
+def _match_depth(cf, kp: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(K,) depth of the candidate's matched keypoints: the keypoint depth where it is known (refined by
+    bundle adjustment, so it agrees with the candidate's pose), else the dense map's value there."""
+    z = np.full(len(idx), np.nan)
+    if cf.kp_depth is not None:
+        z = np.asarray(cf.kp_depth, np.float64)[idx]
+    if cf.depth is not None:
+        miss = ~np.isfinite(z)
+        z[miss] = keypoint_depth(cf.depth, kp[miss])
+    return z
+
+
 def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable] = None, min_inliers: int = 30,
                      ratio: float = 0.9, max_error_px: float = 3.0, min_inlier_ratio: float = 0.2,
                      seed: int = 0) -> Optional[tuple[np.ndarray, int]]:
@@ -175,17 +187,14 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
     if len(qf) < 4 or len(cf) < 4:
         return None
     matcher = matcher or _default_matcher()
-    pairs = np.asarray(matcher(qf.descriptors, cf.descriptors, kind=qf.kind, ratio=ratio), dtype=np.int64)
+    pairs = np.asarray(matcher(qf.place_descriptors, cf.place_descriptors, kind=qf.kind, ratio=ratio), dtype=np.int64)
     if len(pairs) < min_inliers:
         return None
     kp_q = qf.keypoints[pairs[:, 0]].astype(np.float64)
     kp_c = cf.keypoints[pairs[:, 1]].astype(np.float64)
-    if cf.depth is not None:
-        depth = cf.depth
-    elif cf.kp_depth is not None:
-        depth = np.asarray(cf.kp_depth, np.float64)[pairs[:, 1]]
-    else:
+    if cf.depth is None and cf.kp_depth is None:
         return None
+    depth = _match_depth(cf, kp_c, pairs[:, 1])
     K_c = np.asarray(cand.K, np.float64)
     # pose_pnp takes one K: express the query's pixels in the candidate's intrinsics (same rays).
     kp_q = (np.c_[kp_q, np.ones(len(kp_q))] @ (K_c @ np.linalg.inv(np.asarray(query.K, np.float64))).T)[:, :2]

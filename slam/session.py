@@ -20,7 +20,7 @@ from slam.types import FrameFeatures, Keyframe
 FORMAT = "defeat-slam-session"
 VERSION = 1
 NPZ, JSON = "session.npz", "session.json"
-_PER_KF_OPTIONAL = ("depth", "dense", "global_desc", "kp_depth")
+_PER_KF_OPTIONAL = ("depth", "dense", "global_desc", "kp_depth", "place_desc")
 
 
 def _pool_dense(dense: np.ndarray, stride: int) -> np.ndarray:
@@ -77,6 +77,8 @@ def save_run(run_dir: Path, keyframes: list[Keyframe], poses: dict[int, np.ndarr
             arrays[p + "global_desc"] = np.asarray(f.global_desc, np.float32)
         if f.kp_depth is not None:
             arrays[p + "kp_depth"] = np.asarray(f.kp_depth, np.float32)
+        if f.place_desc is not None:
+            arrays[p + "place_desc"] = np.asarray(f.place_desc)
     arrays.update(
         kf_id=np.array([kf.kf_id for kf in keyframes], np.int64),
         frame_index=np.array([kf.frame_index for kf in keyframes], np.int64),
@@ -151,7 +153,7 @@ def load_run(run_dir: Path, expect: Optional[dict] = None, id_offset: int = 0
         feats = FrameFeatures(arr[p + "keypoints"], arr[p + "descriptors"], kind=meta["descriptor_kind"],
                               depth=None if opt["depth"] is None else opt["depth"].astype(np.float32),
                               dense=None if opt["dense"] is None else opt["dense"].astype(np.float32),
-                              global_desc=opt["global_desc"], kp_depth=opt["kp_depth"])
+                              global_desc=opt["global_desc"], kp_depth=opt["kp_depth"], place_desc=opt["place_desc"])
         kf_id = int(arr["kf_id"][i]) + int(id_offset)
         keyframes.append(Keyframe(kf_id=kf_id, frame_index=int(arr["frame_index"][i]), session=str(arr["session"][i]),
                                   T_world_cam=arr["T_world_cam"][i], feats=feats, image=arr[p + "image"],

@@ -24,7 +24,7 @@ from typing import Optional
 
 import numpy as np
 
-from .geometry_est import (backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential, pose_pnp, project,
+from .geometry_est import (RANSAC_MAX_TRIALS, backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential, pose_pnp, project,
                            reprojection_errors, rotation_angle_deg, transform, triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
 from .local_ba import LocalBAConfig, associate, refine_window
@@ -57,6 +57,7 @@ class TrackerConfig:
     rescale_triangulation: bool = False
     densify_min_deg: float = 2.0
     max_rotation_change_deg: float = 10.0
+    ransac_max_trials: int = RANSAC_MAX_TRIALS
     seed: int = 0
     keyframe: KeyframeCriteria = field(default_factory=KeyframeCriteria)
     local_ba: LocalBAConfig = field(default_factory=LocalBAConfig)
@@ -309,7 +310,7 @@ class Tracker:
         ess = None
         if pnp is None or c.prefer_essential_ratio * n_p < int(np.isfinite(z).sum()):
             ess = self._plausible(pose_essential(kp_r, kp_c, self.K, z, c.essential_max_error, self.hw, c.min_inliers,
-                                                 c.seed), T_gate, "essential")
+                                                 c.seed, max_trials=c.ransac_max_trials), T_gate, "essential")
         # compare on the matches PnP could use (those with depth): the essential matrix also
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
@@ -359,7 +360,8 @@ class Tracker:
         step = float(np.linalg.norm(T_prior[:3, 3])) if T_prior is not None else 0.0
         if not step > 0:
             return None
-        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, 2 * c.min_inliers, c.seed)
+        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, 2 * c.min_inliers, c.seed,
+                             max_trials=c.ransac_max_trials)
         if ess is None:
             return None
         T, inl = ess
@@ -381,7 +383,8 @@ class Tracker:
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         if median_parallax(kp_r, kp_c) < c.init_min_parallax_px:
             return None
-        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, c.init_min_points, c.seed)
+        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, c.init_min_points, c.seed,
+                             max_trials=c.ransac_max_trials)
         if ess is None:
             return None
         T, inl = ess

@@ -24,6 +24,9 @@ class FrameFeatures:
         global_desc: (G,) float32 unit-norm place descriptor, or None.
         kp_depth: (M,) float32 depth of each keypoint (sampled from ``depth`` or triangulated), NaN
             where unknown; None when nothing is known yet (monocular before initialisation).
+        place_desc: (M, D) descriptors of the same keypoints for place recognition, when they differ
+            from the tracking ones (FeatNet run at its trained size while tracking uses a larger
+            input: the cross-condition training holds at the trained size only); None: ``descriptors``.
     """
 
     keypoints: np.ndarray
@@ -33,6 +36,7 @@ class FrameFeatures:
     dense: Optional[np.ndarray] = None
     global_desc: Optional[np.ndarray] = None
     kp_depth: Optional[np.ndarray] = None
+    place_desc: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("float", "binary"):
@@ -40,6 +44,13 @@ class FrameFeatures:
         self.keypoints = np.asarray(self.keypoints, dtype=np.float32).reshape(-1, 2)
         if self.descriptors.shape[0] != self.keypoints.shape[0]:
             raise ValueError(f"{self.keypoints.shape[0]} keypoints but {self.descriptors.shape[0]} descriptors")
+        if self.place_desc is not None and self.place_desc.shape[0] != self.keypoints.shape[0]:
+            raise ValueError(f"{self.keypoints.shape[0]} keypoints but {self.place_desc.shape[0]} place descriptors")
+
+    @property
+    def place_descriptors(self) -> np.ndarray:
+        """(M, D) the descriptors place recognition matches: ``place_desc`` if set, else ``descriptors``."""
+        return self.descriptors if self.place_desc is None else self.place_desc
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])

@@ -9,6 +9,10 @@ frontend:
   device: auto               # auto | cpu | cuda
   size: null                 # working (h, w); null: the network input size, or for classical
   max_width: 1280            #   front ends without a network the image size capped at this width
+  net_size: [192, 640]       # (h, w) DispNet/FeatNet run at (multiples of 32; PoseNet keeps its trained size);
+                             #   null: the size they were trained at. The shipped models are 96x320; at 192x640 their
+                             #   finer maps track 3-4x better (synthetic loop ATE day 29 -> 2.1 m, night 28.5 -> 8.3 m)
+                             #   at 2.5x the time. Place recognition then runs FeatNet at the trained size (see place).
   learned_depth: false       # classical front ends: use the checkpoint's depth (only sensible when it was trained on this domain)
   keypoints:                 # defeat front end: where descriptors are sampled from the dense map
     method: corners          # corners (Shi-Tomasi on a CLAHE image) | saliency (descriptor map) | grid
@@ -45,6 +49,7 @@ tracker:
   min_triangulation_deg: 0.5
   rescale_triangulation: false  # monocular: pin new triangulations to the reference's scale
   densify_min_deg: 2.0       # monocular: tracked frames triangulate the keyframe's depth-less matches at this parallax
+  ransac_max_trials: 20000   # essential-matrix RANSAC samples at most (pycolmap's default, 100000, took half the defeat run)
   max_rotation_change_deg: 10.0  # a pose whose rotation is this far from the prior's (motion model / PoseNet) is rejected
 
 keyframe:
@@ -86,7 +91,7 @@ place:
   min_inliers: 25            # PnP inliers of a closure ...
   min_inlier_ratio: 0.3      # ... and inliers over matches (random matches reach a few %)
   ratio: 1.0                 # mutual nearest neighbours only: day/night descriptors rarely pass Lowe's test
-  max_error_px: 3.0
+  max_error_px: 6.0          # PnP inlier threshold at working size: 3 px of the 96x320 map the place descriptors come from
 
 mapping:
   voxel: 0.1

@@ -51,6 +51,27 @@ def test_predictor_matches_model_directly(checkpoint):
     assert torch.allclose(depth, 1 / (a * disp + b), rtol=1e-5)
 
 
+def test_input_size_override(checkpoint):
+    """Depth and descriptors at a chosen size equal the networks run on that input; PoseNet keeps
+    the trained size, so its prior does not change."""
+    pred = DeFeatPredictor.from_checkpoint(checkpoint, device="cpu")
+    imgs = torch.rand(2, 3, 128, 384)
+    T_before = pred.relative_pose(imgs[:1], imgs[1:])
+    pred.set_input_size((128, 384))
+    assert pred.input_size == (128, 384) and pred.trained_size == (64, 192)
+    depth, feats = pred.depth_and_features(imgs)
+    assert depth.shape == (2, 1, 128, 384) and feats.shape == (2, 8, 128, 384)
+    with torch.no_grad():
+        ref = pred.model.nets["feat"](imgs)
+    assert torch.allclose(feats, ref, atol=1e-6)
+    assert np.allclose(pred.relative_pose(imgs[:1], imgs[1:]), T_before, atol=1e-6)
+    pred.set_input_size(None)
+    assert pred.depth_and_features(imgs)[0].shape == (2, 1, 64, 192)
+    for bad in [(100, 384), (128, 0)]:
+        with pytest.raises(ValueError, match="multiples of 32"):
+            pred.set_input_size(bad)
+
+
 class Evil:
     """Any class: unpickling it would mean running arbitrary code paths."""
 

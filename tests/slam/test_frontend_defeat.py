@@ -79,6 +79,10 @@ def test_config_values_are_type_checked():
     cfg = load_config(None, ["tracker.radius=30", "mapping.trunc=0.3", "global_ba.enabled=false"])
     assert cfg["tracker"]["radius"] == 30.0 and isinstance(cfg["tracker"]["radius"], float)
     assert cfg["mapping"]["trunc"] == 0.3 and cfg["global_ba"]["enabled"] is False
+    from slam.geometry_est import RANSAC_MAX_TRIALS
+    from slam.pipeline import tracker_config
+    assert tracker_config(load_config()).ransac_max_trials == RANSAC_MAX_TRIALS
+    assert tracker_config(load_config(None, ["tracker.ransac_max_trials=500"])).ransac_max_trials == 500
 
 
 def test_extract_at_twice_the_network_size(predictor):
@@ -115,3 +119,51 @@ def test_extract_at_twice_the_network_size(predictor):
     np.testing.assert_allclose(f.depth, up_d, rtol=1e-5)
     sal = DeFeatSource(predictor, {"method": "saliency", "n": 100}).extract([img])[0]
     assert sal.keypoints[:, 0].max() > 192  # saliency peaks mapped to image pixels
+
+
+def test_net_size_runs_the_networks_at_that_size(tmp_path):
+    """``frontend.net_size``: the checkpoint's DispNet/FeatNet run at the chosen size, which becomes the
+    working size; the dense maps then have the image's resolution."""
+    from slam.frontend import load_predictor
+    from slam.pipeline import working_size
+
+    torch.manual_seed(0)
+    path = tmp_path / "small.pt"
+    torch.save(make_checkpoint(_cfg(), 0, DeFeatPredictor.from_config(_cfg(), seed=0).model.state_dict()), path)
+    cfg = load_config(None, ["frontend.net_size=[128, 384]"])
+    pred = load_predictor(path, "cpu", cfg["frontend"]["net_size"])
+    seq = read_kitti_odometry(DATA / "kitti_odometry", "07")
+    assert working_size(seq, cfg, pred) == (128, 384) and pred.trained_size == (64, 192)
+    f = DeFeatSource(pred, {"method": "corners", "n": 100}).extract([np.random.default_rng(0).random((128, 384, 3),
+                                                                                                     np.float32)])[0]
+    assert f.dense.shape == (8, 128, 384) and f.depth.shape == (128, 384)
+    assert load_predictor(path, "cpu").input_size == (64, 192)
+
+
+def test_place_descriptors_at_the_trained_size(tmp_path):
+    """Tracking above the trained size: new keyframes get place descriptors and a global descriptor from
+    FeatNet run at the trained size (equal to a predictor left at that size); at the trained size the
+    tracking descriptors serve and nothing is added."""
+    from slam.keypoints import sample_descriptors
+    from slam.place import dense_global_descriptor
+    from slam.types import Keyframe
+
+    base = DeFeatPredictor.from_config(_cfg(), seed=0)
+    big = DeFeatPredictor(base.cfg, copy.deepcopy(base.model), base.device)
+    big.set_input_size((128, 384))
+    img = (np.random.default_rng(2).random((128, 384, 3)) * 255).astype(np.uint8)
+    src = DeFeatSource(big, {"method": "corners", "n": 150})
+    f = src.extract([img.astype(np.float32) / 255])[0]
+    kf = Keyframe(0, 0, "", np.eye(4), f, img, np.eye(3))
+    src.describe_places([kf])
+    x = torch.from_numpy(img.astype(np.float32) / 255).permute(2, 0, 1)[None]
+    coarse = base.depth_and_features(x)[1][0].numpy()  # (8, 64, 192), the trained size
+    np.testing.assert_allclose(kf.feats.place_desc, sample_descriptors(coarse, f.keypoints, size=(128, 384)), atol=1e-5)
+    np.testing.assert_allclose(kf.feats.global_desc, dense_global_descriptor(coarse), atol=1e-5)
+    assert not np.allclose(kf.feats.place_desc, f.descriptors, atol=1e-2)  # the fine map differs
+    small = DeFeatSource(base, {"method": "corners", "n": 150})
+    g = small.extract([img[::2, ::2].astype(np.float32) / 255])[0]
+    kf2 = Keyframe(1, 1, "", np.eye(4), g, img[::2, ::2].copy(), np.eye(3))
+    small.describe_places([kf2])
+    assert kf2.feats.place_desc is None and kf2.feats.global_desc is None
+    np.testing.assert_array_equal(kf2.feats.place_descriptors, g.descriptors)

@@ -64,6 +64,9 @@ def test_essential_scale_from_depth():
     assert abs(np.linalg.norm(unit[:3, 3]) - 1.0) < 1e-9
     cosang = unit[:3, 3] @ T[:3, 3] / np.linalg.norm(T[:3, 3])
     assert cosang > 0.999
+    # the sample cap: the minimum number of samples still finds this scene's model (20 % outliers)
+    capped, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, max_trials=100)
+    assert max(_pose_err(T, capped)) < 0.2
 
 
 def test_triangulate_matches_known_points():

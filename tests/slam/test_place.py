@@ -149,6 +149,44 @@ def test_verify_handles_different_intrinsics():
     np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
 
 
+def test_verify_matches_place_descriptors():
+    """With ``place_desc`` set, verification matches those, not the tracking descriptors."""
+    query, cand, T_q_c = _two_view(seed=7)
+    rng = np.random.default_rng(8)
+    place_q, place_c = query.feats.descriptors, cand.feats.descriptors
+    # tracking descriptors that match nothing across the two views
+    query.feats.descriptors = _unit(rng.normal(size=place_q.shape), 1).astype(np.float32)
+    assert verify_candidate(query, cand, match, min_inliers=30) is None
+    query.feats.place_desc, cand.feats.place_desc = place_q, place_c.copy()
+    cand.feats.descriptors = _unit(rng.normal(size=place_c.shape), 1).astype(np.float32)
+    T_c_q, n_in = verify_candidate(query, cand, match, min_inliers=30)
+    assert n_in >= 140
+    np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
+    with pytest.raises(ValueError, match="place descriptors"):
+        FrameFeatures(query.feats.keypoints, query.feats.descriptors, place_desc=place_q[:5])
+
+
+def test_verify_prefers_keypoint_depth():
+    """The candidate's keypoint depths (bundle-adjusted) win over its dense map; the map fills the
+    keypoints that have none."""
+    from slam.place import _match_depth
+
+    query, cand, T_q_c = _two_view(seed=9)
+    kp = cand.feats.keypoints.astype(np.float64)
+    true_z = cand.feats.depth[kp[:, 1].astype(int), kp[:, 0].astype(int)].astype(np.float64)
+    cand.feats.depth = cand.feats.depth * np.float32(1.7)  # a dense map off in scale
+    cand.feats.kp_depth = true_z.astype(np.float32)
+    cand.feats.kp_depth[::4] = np.nan
+    idx = np.arange(len(kp))
+    z = _match_depth(cand.feats, kp, idx)
+    known = np.isfinite(cand.feats.kp_depth)
+    np.testing.assert_allclose(z[known], true_z[known], rtol=1e-6)
+    np.testing.assert_allclose(z[~known], 1.7 * true_z[~known], rtol=1e-5)
+    cand.feats.kp_depth[::4] = true_z[::4]
+    T_c_q, _ = verify_candidate(query, cand, match, min_inliers=30)
+    np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
+
+
 def test_verify_rejects_random_matches():
     query, cand, _ = _two_view(seed=5)
     rng = np.random.default_rng(6)

@@ -26,7 +26,8 @@ def _keyframes(kind: str = "float", seed: int = 0) -> list[Keyframe]:
             depth=rng.uniform(1, 50, size=(H, W)).astype(np.float32) if i != 1 else None,
             dense=rng.normal(size=(4, H, W)).astype(np.float32),
             global_desc=rng.normal(size=(20,)).astype(np.float32),
-            kp_depth=rng.uniform(1, 9, size=(m,)).astype(np.float32) if i == 2 else None)
+            kp_depth=rng.uniform(1, 9, size=(m,)).astype(np.float32) if i == 2 else None,
+            place_desc=rng.normal(size=(m, desc.shape[1])).astype(desc.dtype) if i == 0 else None)
         T = np.eye(4)
         T[:3, 3] = rng.normal(size=3)
         out.append(Keyframe(kf_id=10 + i, frame_index=3 * i, session="day", T_world_cam=T, feats=feats,
@@ -67,6 +68,10 @@ def test_round_trip_exact(tmp_path, kind):
         assert (a.feats.kp_depth is None) == (b.feats.kp_depth is None)
         if a.feats.kp_depth is not None:
             assert np.array_equal(a.feats.kp_depth, b.feats.kp_depth)
+        assert (a.feats.place_desc is None) == (b.feats.place_desc is None)
+        if a.feats.place_desc is not None:
+            assert a.feats.place_desc.dtype == b.feats.place_desc.dtype
+            assert np.array_equal(a.feats.place_desc, b.feats.place_desc)
     assert bmeta["sequence"] == "robotcar_day" and bmeta["config"] == {"ratio": 0.9}
     assert bmeta["descriptor_kind"] == kind and bmeta["descriptor_dim"] == (8 if kind == "float" else 32)
     assert bmeta["global_dim"] == 20 and bmeta["dense_dim"] == 4 and bmeta["working_size"] == [H, W]
