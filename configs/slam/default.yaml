@@ -11,8 +11,9 @@ frontend:
   max_width: 1280            #   front ends without a network the image size capped at this width
   net_size: [192, 640]       # (h, w) DispNet/FeatNet run at (multiples of 32; PoseNet keeps its trained size);
                              #   null: the size they were trained at. The shipped models are 96x320; at 192x640 their
-                             #   finer maps track 3-4x better (synthetic loop ATE day 29 -> 2.1 m, night 28.5 -> 8.3 m)
-                             #   at 2.5x the time. Place recognition then runs FeatNet at the trained size (see place).
+                             #   finer maps track far better (synthetic loop, seed 0: ATE day 29.0 -> 5.8 m, night
+                             #   28.5 -> 12.9 m) at about 3x the time. Place recognition then runs FeatNet at the
+                             #   trained size (FrameFeatures.place_desc): only there do day and night descriptors agree.
   learned_depth: false       # classical front ends: use the checkpoint's depth (only sensible when it was trained on this domain)
   keypoints:                 # defeat front end: where descriptors are sampled from the dense map
     method: corners          # corners (Shi-Tomasi on a CLAHE image) | saliency (descriptor map) | grid
