@@ -13,7 +13,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from slam.geometry_est import keypoint_depth, pose_pnp
-from slam.types import Keyframe
+from slam.types import FrameFeatures, Keyframe
 
 _BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).astype(np.float32)  # (256, 8)
 
@@ -151,7 +151,7 @@ def _default_matcher() -> Callable:
     return match
 
 
-def _match_depth(cf, kp: np.ndarray, idx: np.ndarray) -> np.ndarray:
+def _match_depth(cf: FrameFeatures, kp: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """(K,) depth of the candidate's matched keypoints: the keypoint depth where it is known (refined by
     bundle adjustment, so it agrees with the candidate's pose), else the dense map's value there."""
     z = np.full(len(idx), np.nan)
@@ -169,7 +169,8 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
     """Geometric check of a retrieved place: match keypoints, PnP RANSAC on the candidate's depth.
 
     Args:
-        query, cand: keyframes; ``cand`` needs a depth map (``feats.depth``) or keypoint depths (``feats.kp_depth``).
+        query, cand: keyframes; ``cand`` needs keypoint depths (``feats.kp_depth``, used where finite) or a
+            depth map (``feats.depth``, for the rest). Both match their ``feats.place_descriptors``.
         matcher: ``match(desc_a, desc_b, kind=..., ratio=...) -> (K, 2)`` index pairs; defaults to slam.matching.match.
         min_inliers: fewer PnP inliers than this rejects the candidate.
         ratio: Lowe ratio for the matcher.
