@@ -96,8 +96,7 @@ class _Backend:
             self.ref_session = kfs[0].session if kfs else None
 
     def _add_place(self, kf: Keyframe) -> None:
-        if kf.feats.global_desc is None:
-            kf.feats.global_desc = pl.global_descriptor(kf.feats.dense, kf.feats.descriptors)
+        pl.keyframe_descriptor(kf)  # cached on kf.feats before the map it pools is dropped
         kf.feats.dense = None  # pooled into global_desc; the full map would cost MBs per keyframe
         self.db.add(kf)
         self.kfs[kf.kf_id] = kf
@@ -114,9 +113,7 @@ class _Backend:
 
     def _closures(self, kf: Keyframe, session: Optional[str], exclude: int) -> list[tuple]:
         p = self.cfg["place"]
-        if kf.feats.global_desc is None:
-            kf.feats.global_desc = pl.global_descriptor(kf.feats.dense, kf.feats.descriptors)
-        out = []
+        out = []  # the query computes and caches kf's global descriptor (place.keyframe_descriptor)
         for cand_id, score in self.db.query(kf, exclude_recent=exclude, top_k=p["top_k"], session=session,
                                             min_score=p["min_score"]):
             cand = self.kfs.get(cand_id)

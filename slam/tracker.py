@@ -24,8 +24,8 @@ from typing import Optional
 
 import numpy as np
 
-from .geometry_est import (RANSAC_MAX_TRIALS, backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential, pose_pnp, project,
-                           reprojection_errors, rotation_angle_deg, transform, triangulate)
+from .geometry_est import (RANSAC_MAX_TRIALS, backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential,
+                           pose_pnp, project, reprojection_errors, rotation_angle_deg, transform, triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
 from .local_ba import LocalBAConfig, associate, refine_window
 from .matching import match
