@@ -3,7 +3,7 @@
     python -m eval.bench [--quick] [--json] [--out DIR] [--checkpoint C] [--checkpoint-nofeat C]
                          [--data-root DIR] [--data-cache DIR] [--sections a,b,...] [--set KEY=VALUE]
 
-Sections (all by default):
+Sections (all but multisession by default):
   speed     bare DeFeat forward frames/s (``defeat.profile``) against SLAM end-to-end frames/s at the
             same resolution (``slam.run`` metrics.json), and one training step against the bare
             forward+backward of the three networks;
@@ -12,7 +12,9 @@ Sections (all by default):
             sift front ends and PoseNet alone (``defeat.profile vo``);
   ablation  full vs "no feat" checkpoint: depth abs_rel / a1 by day and by night (median scaling, no crop,
             1e-3..80 m) and ATE by night;
-  features  SAND AUC (global, local) of FeatNet, ORB and SIFT descriptors, day-to-day and day-to-night.
+  features  SAND AUC (global, local) of FeatNet, ORB and SIFT descriptors, day-to-day and day-to-night;
+  multisession (only when asked: ``--sections multisession``, ~40 min on 2 cores) per RANSAC seed
+            (``slam_seeds``), the synthetic night run alone and against that seed's day run: ATE, closures.
 
 `eval` imports neither `defeat` nor `slam`: everything runs through their CLIs and their files.
 Writes DIR/bench.json (results, config, git commit, version, machine, date), DIR/bench.md (the
@@ -36,9 +38,10 @@ from .bench_features import section_features
 from .bench_report import build_rows, format_markdown, format_table, provenance_line
 from .bench_runner import REPO, Runner
 from .bench_sections import (FRONTENDS, BenchConfig, BenchContext, guarded, section_ablation, section_accuracy,
-                             section_long, section_profile, section_speed)
+                             section_long, section_multisession, section_profile, section_speed)
 
-SECTIONS = ("speed", "long", "accuracy", "ablation", "features")
+SECTIONS = ("speed", "long", "accuracy", "ablation", "features", "multisession")
+DEFAULT_SECTIONS = SECTIONS[:-1]  # multisession is nine 300-frame runs: asked for by name
 DEFAULT_CHECKPOINT = REPO / "defeat" / "assets" / "demo.pt"
 DEFAULT_CHECKPOINT_NOFEAT = REPO / "defeat" / "assets" / "demo_nofeat.pt"
 DEFAULT_DATA_ROOT = REPO / ".." / "shared" / "data"
@@ -100,6 +103,8 @@ def run_sections(ctx: BenchContext, wanted: tuple[str, ...]) -> tuple[dict, dict
         timed("ablation", section_ablation, ctx)
     if "features" in wanted:
         timed("features", section_features, ctx)
+    if "multisession" in wanted:
+        timed("multisession", section_multisession, ctx)
     return res, secs
 
 
@@ -112,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-nofeat", default=str(DEFAULT_CHECKPOINT_NOFEAT), help='"no feat" ablation checkpoint')
     p.add_argument("--data-root", default=str(DEFAULT_DATA_ROOT), help="real data root (kitti_07)")
     p.add_argument("--data-cache", default=None, help="rendered synthetic worlds (default OUT/../bench_data)")
-    p.add_argument("--sections", default=",".join(SECTIONS), help=f"comma list of {', '.join(SECTIONS)}")
+    p.add_argument("--sections", default=",".join(DEFAULT_SECTIONS),
+                   help=f"comma list of {', '.join(SECTIONS)} (default: all but multisession)")
     p.add_argument("--frontends", default=",".join(FRONTENDS), help="accuracy front ends (defeat,orb,sift,posenet)")
     p.add_argument("--long-frontend", choices=["defeat", "orb", "sift"], default=None,
                    help="front end of the long drive (default defeat with a checkpoint, else orb)")

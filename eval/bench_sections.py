@@ -37,6 +37,7 @@ class BenchConfig:
     profile_warmup: int = 2
     profile_batch: int = 8                # frames per network call, as slam.run's frontend.chunk
     seed: int = 0
+    slam_seeds: tuple[int, ...] = (0, 1, 2)  # multisession: RANSAC seeds (one day, night, night+day run each)
 
     @classmethod
     def preset(cls, quick: bool) -> "BenchConfig":
@@ -112,7 +113,8 @@ def guarded(fn, *args, **kwargs) -> dict:
 
 # -- slam.run ----------------------------------------------------------------------------------
 def slam_run(ctx: BenchContext, sequence: str, frontend: str, out: Path, checkpoint: Path | None,
-             max_frames: int | None = None, learned_depth: bool = False, log: str = "") -> dict:
+             max_frames: int | None = None, learned_depth: bool = False, log: str = "",
+             extra: tuple = ()) -> dict:
     """One ``python -m slam.run``; returns its metrics.json plus per-frame times when it wrote them.
 
     Classical front ends run as plain OpenCV baselines (``learned_depth=false``) unless asked otherwise.
@@ -125,7 +127,7 @@ def slam_run(ctx: BenchContext, sequence: str, frontend: str, out: Path, checkpo
         args += ["--max-frames", max_frames]
     if frontend != "defeat":
         args += ["--set", f"frontend.learned_depth={'true' if learned_depth else 'false'}"]
-    ctx.runner.module("slam.run", args, log=log or f"slam_{out.name}")
+    ctx.runner.module("slam.run", args + list(extra), log=log or f"slam_{out.name}")
     metrics = json.loads((out / "metrics.json").read_text())
     metrics.pop("config", None)
     metrics["frame_seconds"] = read_frame_times(out, metrics)
@@ -298,3 +300,35 @@ def section_ablation(ctx: BenchContext) -> dict:
             ctx.need_checkpoint(nofeat), learned_depth=True, log=f"slam_ablation_{model}")))
     return res
 
+
+
+def _session_entry(m: dict) -> dict:
+    keys = ("ate_sim3", "ate_sim3_pose_graph", "loop_closures", "cross_session_closures", "merge_scale",
+            "tracking_failures", "fps", "frames")
+    return {k: m.get(k) for k in keys}
+
+
+def section_multisession(ctx: BenchContext) -> dict:
+    """Per RANSAC seed: a synthetic day run, the night run alone, and the night run against that day run.
+
+    The defeat front end with the cross-domain checkpoint when it exists (``defeat/assets/demo_xdomain.pt``
+    next to ``--checkpoint``), since only that model verifies night keyframes against day ones.
+    """
+    ck = ctx.checkpoint.with_name("demo_xdomain.pt")
+    ck = ck if ck.is_file() else ctx.need_checkpoint()
+    day, night = str(ctx.synthetic("day")), str(ctx.synthetic("night"))
+    work = ctx.work / "multisession"
+    out: dict = {"checkpoint": ck.name, "seeds": {}}
+    for seed in ctx.cfg.slam_seeds:
+        s = ("--set", f"seed={seed}")
+        per: dict = {}
+        per["day"] = guarded(lambda: _session_entry(slam_run(ctx, day, "defeat", work / f"day_{seed}", ck,
+                                                             log=f"slam_ms_day_{seed}", extra=s)))
+        per["night"] = guarded(lambda: _session_entry(slam_run(ctx, night, "defeat", work / f"night_{seed}", ck,
+                                                               log=f"slam_ms_night_{seed}", extra=s)))
+        ref = ("--reference", work / f"day_{seed}") + s
+        per["night_with_day"] = ({"error": "no day run to localise against"} if "error" in per["day"] else guarded(
+            lambda: _session_entry(slam_run(ctx, night, "defeat", work / f"night_ref_{seed}", ck,
+                                            log=f"slam_ms_night_ref_{seed}", extra=ref))))
+        out["seeds"][str(seed)] = per
+    return out

@@ -306,6 +306,10 @@ class PoseGraph:
             vals.insert(_key(kf_id), gtsam.Pose3(np.asarray(poses[kf_id], dtype=np.float64)))
         return float(self._full_graph(self.robust).error(vals))
 
+    def edges(self) -> list[tuple[str, int, int, np.ndarray, np.ndarray]]:
+        """Every relative edge as added: ``(kind, i, j, T_i_j (4, 4), sigmas (6,))``."""
+        return [(kind, i, j, meas.matrix(), sig.copy()) for kind, i, j, meas, sig in self._edges]
+
     def relative_factors(self) -> list[tuple[str, int, int, np.ndarray, gtsam.noiseModel.Base]]:
         """Every relative-pose factor as ``(kind, i, j, T_i_j (4, 4), noise model)``, closures under
         the graph's robust kernel: the pose graph's constraints, for a solver that adds its own."""

@@ -66,6 +66,9 @@ def associate(a: Keyframe, b: Keyframe, pairs: np.ndarray, next_id: int) -> int:
     return next_id + int(new.sum())
 
 
+LAMBDA_UPPER_BOUND = 1e12  # Levenberg-Marquardt damping ceiling (gtsam's default is 1e5), see bundle_adjust
+
+
 def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                   points: np.ndarray, n_fixed: Union[int, np.ndarray], cfg: LocalBAConfig,
                   between: Sequence[tuple] = ()) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
@@ -107,6 +110,11 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
         graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(np.asarray(T_ij, np.float64)), model))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(cfg.iterations))
+    # gtsam damps with lambda * I and gives up once lambda passes 1e5. In scenes whose unit of
+    # length is small (network depth units: points ~0.1 away) reprojection Hessians reach 1e8 and
+    # more, so that bound is no damping at all: the final adjustment of a synthetic day run took
+    # 0 steps and kept every pose. A bound this high lets lambda grow until the step is accepted.
+    params.setlambdaUpperBound(LAMBDA_UPPER_BOUND)
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     out_poses = [result.atPose3(X(i)).matrix() for i in range(len(poses))]
     out_pts = np.array([result.atPoint3(L(j)) for j in range(len(points))], np.float64).reshape(-1, 3)

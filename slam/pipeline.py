@@ -1,5 +1,10 @@
 """The SLAM loop: frames -> front end -> tracker -> pose graph (+ place recognition) -> trajectory.
 
+With a reference run, cross-session closures are verified while the run goes (retrieved by
+appearance, then also along the reference's sequence from the last match) but only used at the
+end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge), before the
+final bundle adjustment.
+
 Kept apart from the CLI (slam.run) so tests and benchmarks can call :func:`run_sequence` directly.
 """
 from __future__ import annotations
@@ -23,6 +28,7 @@ from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .matching import match
+from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions
 from .tracker import Tracker, TrackerConfig
 from .types import Keyframe
 
@@ -51,6 +57,7 @@ class RunResult:
     working_size: tuple[int, int] = (0, 0)
     K: np.ndarray = field(default_factory=lambda: np.eye(3))
     relocalised: bool = False
+    merge_scale: Optional[float] = None  # live -> reference unit of the session merge (None: not merged)
     frame_seconds: list[float] = field(default_factory=list)  # wall time per frame (chunked network time shared)
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
 
@@ -87,8 +94,13 @@ class _Backend:
         self.ref_session: Optional[str] = None
         self.kfs: dict[int, Keyframe] = {}
         self.first_live: Optional[int] = None
+        self.cross: list[CrossClosure] = []  # held for the merge at the end (backend.session_merge)
+        self.ref_poses: dict[int, np.ndarray] = {}
+        self.ref_order: list[int] = []
         if reference is not None:
             kfs, poses = reference
+            self.ref_poses = {kf.kf_id: np.asarray(poses[kf.kf_id], np.float64) for kf in kfs}
+            self.ref_order = sorted(self.ref_poses)
             for kf in kfs:
                 kf.T_world_cam = np.asarray(poses[kf.kf_id], np.float64)
                 self.graph.add_keyframe(kf.kf_id, kf.T_world_cam, fixed=True)
@@ -111,16 +123,31 @@ class _Backend:
         cand_id, T_cand_query, _, _ = hit[0]
         return self.kfs[cand_id].T_world_cam @ T_cand_query
 
+    def _guided(self, kf: Keyframe) -> list[tuple[int, float]]:
+        """Reference keyframes around the last cross-session match (:func:`place.sequence_candidates`), score NaN."""
+        p = self.cfg["place"]
+        if not self.cross:
+            return []
+        last = self.cross[-1]
+        gap = sum(1 for k, other in self.kfs.items() if other.session == kf.session and k > last.live_id)
+        return [(k, float("nan")) for k in pl.sequence_candidates(self.ref_order, last.ref_id, gap,
+                                                                    int(p["guided"]), int(p["guided_window"]))]
+
     def _closures(self, kf: Keyframe, session: Optional[str], exclude: int) -> list[tuple]:
         p = self.cfg["place"]
         out = []  # the query computes and caches kf's global descriptor (place.keyframe_descriptor)
-        for cand_id, score in self.db.query(kf, exclude_recent=exclude, top_k=p["top_k"], session=session,
-                                            min_score=p["min_score"]):
+        found = self.db.query(kf, exclude_recent=exclude, top_k=p["top_k"], session=session, min_score=p["min_score"])
+        if session is not None and session == self.ref_session:
+            seen = {c for c, _ in found}
+            found += [(c, sc) for c, sc in self._guided(kf) if c not in seen]
+        for cand_id, score in found:
             cand = self.kfs.get(cand_id)
             if cand is None or cand.session == kf.session and session is None and abs(cand_id - kf.kf_id) < exclude:
                 continue
-            res = pl.verify_candidate(kf, cand, match, min_inliers=p["min_inliers"], ratio=p["ratio"],
-                                      max_error_px=p["max_error_px"], min_inlier_ratio=p["min_inlier_ratio"],
+            guided = not np.isfinite(score)  # proposed by the sequence, not by appearance: see place.guided_*
+            res = pl.verify_candidate(kf, cand, match, ratio=p["ratio"], max_error_px=p["max_error_px"],
+                                      min_inliers=p["guided_min_inliers" if guided else "min_inliers"],
+                                      min_inlier_ratio=p["guided_min_inlier_ratio" if guided else "min_inlier_ratio"],
                                       seed=int(self.cfg["seed"]))
             log.debug("keyframe %d -> %d: score %.3f, %s", kf.kf_id, cand_id, score,
                       "rejected" if res is None else f"{res[1]} inliers")
@@ -147,6 +174,23 @@ class _Backend:
             sig = be.noise_from_inliers(max(e["n_inliers"], 1), rmse, self.focal, depth)
             self.graph.add_odometry(e["i"], e["j"], e["T_i_j"], sig)
 
+    def merge(self, live: dict[int, np.ndarray]) -> Optional[tuple[Similarity, dict[int, np.ndarray]]]:
+        """Bring the live session, solved alone (``live``), into the reference world with the held
+        cross-session closures (slam.merge); the merged graph replaces the live one. None: nothing to merge."""
+        b = self.cfg["backend"]
+        mc = MergeConfig(float(b["merge_min_spread"]), float(b["merge_robust_param"]),
+                         float(b["merge_live_sigma_scale"]))
+        try:
+            out = merge_sessions(self.graph, live, self.ref_poses, self.cross, mc)
+        except RuntimeError as e:  # gtsam failed on the merged graph: the live session stays on its own
+            log.warning("merging into the reference failed (%s); the run keeps its own frame", str(e).strip()[:200])
+            return None
+        if out is None:
+            return None
+        sim, poses, self.graph = out
+        log.info("merged into the reference: scale %.4g, %d cross-session closures", sim.s, self.graph.n_cross_session)
+        return sim, poses
+
     def detect_closures(self, kf: Keyframe) -> None:
         """Loop closures within the live session and cross-session closures to the reference."""
         p = self.cfg["place"]
@@ -156,12 +200,16 @@ class _Backend:
         scale = float(self.cfg["backend"]["loop_sigma_scale"])
         live = self._closures(kf, kf.session, exclude=p["exclude_recent"])
         cross = self._closures(kf, self.ref_session, exclude=0) if self.ref_session is not None else []
+        cross = sorted(cross, key=lambda h: -h[2])  # retrieved and guided alike: the best-supported one
         for hits, kind in ((live[:1], "loop"), (cross[:1], "cross_session")):
             for cand_id, T_cand_query, n_in, score in hits:
                 depth = self.kfs[cand_id].feats.kp_depth
                 d = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else 1.0
                 sig = scale * be.noise_from_inliers(n_in, p["max_error_px"] / 2, self.focal, d)
-                self.graph.add_loop(cand_id, kf.kf_id, T_cand_query, sig, kind=kind)
+                if kind == "cross_session":
+                    self.cross.append(CrossClosure(kf.kf_id, cand_id, T_cand_query, sig, n_in))
+                if kind == "loop" or not self.cfg["backend"]["session_merge"]:
+                    self.graph.add_loop(cand_id, kf.kf_id, T_cand_query, sig, kind=kind)
                 log.info("keyframe %d: %s closure with keyframe %d (%d inliers, score %.2f)",
                          kf.kf_id, kind, cand_id, n_in, score)
         self._add_place(kf)
@@ -278,7 +326,9 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     except RuntimeError as e:
         log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
         after = before
-    frame_to_kf = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
+    after, merge_scale = _merge_reference(tracker, bk, cfg, after)
+    s = 1.0 if merge_scale is None else merge_scale
+    frame_to_kf = [(r.ref_kf, _scaled(r.T_ref_cam, s)) for r in tracker.results]
     graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
     live_after = _global_adjust(tracker, bk, cfg, K, after)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
@@ -287,9 +337,10 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         poses=poses, poses_frontend=frontend_poses, poses_graph=graph_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
         keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=live_after,
         methods=[r.method for r in tracker.results], lost=np.array([r.lost for r in tracker.results]),
-        skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=bk.graph.n_cross_session,
+        skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=len(bk.cross),
         n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw, K=K, relocalised=relocalised,
-        frame_seconds=frame_seconds, keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe])
+        merge_scale=merge_scale, frame_seconds=frame_seconds,
+        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe])
 
 
 def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, after: dict) -> dict[int, np.ndarray]:
@@ -309,6 +360,36 @@ def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, aft
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
                  len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
     return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}
+
+
+def _merge_reference(tracker: Tracker, bk: _Backend, cfg: dict, after: dict) -> tuple[dict, Optional[float]]:
+    """Keyframe poses after the session merge (``backend.session_merge``) and its scale, or ``after``
+    and None when there is nothing to merge. Merged keyframes' depths move to the reference's unit."""
+    if not bk.cross or not cfg["backend"]["session_merge"]:
+        return after, None
+    merged = bk.merge({k: after[k] for k in tracker.keyframes})
+    if merged is None:
+        return after, None
+    _rescale_depth(tracker.keyframes.values(), merged[0].s)
+    return merged[1], merged[0].s
+
+
+def _scaled(T: np.ndarray, s: float) -> np.ndarray:
+    """``T`` with its translation times ``s``."""
+    out = np.array(T, np.float64)
+    out[:3, 3] *= s
+    return out
+
+
+def _rescale_depth(keyframes, s: float) -> None:
+    """Keypoint depths and depth maps of merged keyframes in the reference's unit (``s`` live -> reference)."""
+    if s == 1.0:
+        return
+    for kf in keyframes:
+        if kf.feats.kp_depth is not None:
+            kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * s).astype(np.float32)
+        if kf.feats.depth is not None:
+            kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * s).astype(np.float32)
 
 
 class _threads:

@@ -146,6 +146,26 @@ class PlaceDatabase:
         return [(int(self._ids[i]), float(scores[i])) for i in best]
 
 
+def sequence_candidates(order: list[int], last: int, gap: int, ahead: int, window: int) -> list[int]:
+    """Keyframes of a reference run to verify after a match with ``last``, ``gap`` live keyframes ago.
+
+    Retrieval alone placed 3 of 76 night keyframes in the day run; once one is placed, the next
+    ones most likely show the reference keyframes that follow it. So the one before ``last``,
+    ``last`` and up to ``gap + 1 + ahead`` after it are proposed, while ``gap <= window``.
+
+    Args:
+        order: the reference's keyframe ids in time order.
+        last: the reference keyframe of the last verified match (in ``order``).
+        gap: live keyframes made since that match.
+        ahead: how many more than ``gap + 1`` to look ahead (0: off).
+        window: the match is stale, and nothing is proposed, once ``gap`` exceeds this.
+    """
+    if ahead <= 0 or gap > window or last not in order:
+        return []
+    at = order.index(last)
+    return list(order[max(0, at - 1):min(len(order), at + 2 + gap + ahead)])
+
+
 def _default_matcher() -> Callable:
     from slam.matching import match
     return match

@@ -77,12 +77,12 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
         "fps": res.fps, "seconds": res.seconds, "loop_closures": res.n_loops,
         "cross_session_closures": res.n_cross_session, "tracking_failures": int(res.lost.sum()),
         "reinitialisations": res.n_reinit, "skipped_frames": res.skipped, "relocalised": res.relocalised,
+        "merge_scale": res.merge_scale,
         "pose_methods": {m: res.methods.count(m) for m in sorted(set(res.methods))},
         "keyframe_reasons": _reason_counts(res.keyframe_reasons),
         "working_size": list(res.working_size), "frame_seconds": [round(t, 5) for t in res.frame_seconds],
         "checkpoint": checkpoint, "reference": reference,
-        "scale": "network depth units" if frontend == "defeat" or res.keyframes[0].feats.depth is not None
-        else "monocular: first baseline = 1 unit", "version": __version__, "config": cfg,
+        "scale": _scale_note(frontend, res), "version": __version__, "config": cfg,
     }
     m = None
     if seq.poses is not None:
@@ -149,6 +149,15 @@ def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
+
+
+def _scale_note(frontend: str, res) -> str:
+    """What one unit of length in the outputs is."""
+    if res.merge_scale is not None:
+        return f"the reference run's units (this run's own times {res.merge_scale:.4g})"
+    if frontend == "defeat" or res.keyframes[0].feats.depth is not None:
+        return "network depth units"
+    return "monocular: first baseline = 1 unit"
 
 
 def main(argv: Optional[list[str]] = None) -> int:

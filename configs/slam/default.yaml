@@ -83,6 +83,10 @@ backend:
   prior_sigmas: [0.05, 0.05, 0.05, 0.5, 0.5, 0.5]      # PoseNet / motion-model links (rad, m)
   reference_prior_sigmas: [0.5, 0.5, 0.5, 5.0, 5.0, 5.0]  # soft anchor of the first keyframe with --reference
   loop_sigma_scale: 2.0      # closures: sigmas of a tracking edge with the same inliers, times this
+  session_merge: true        # --reference: solve the run alone, then bring it over by a Sim(3) fitted to its closures (slam.merge)
+  merge_min_spread: 0.1      # ... the scale is fitted only if the closures spread over this fraction of the run (RMS)
+  merge_robust_param: 3.0    # ... closures' kernel width there (a right 6-dof closure is ~2.4 sigma off)
+  merge_live_sigma_scale: 4.0  # ... the live run's edges loosened this much (night: 6.9 sigma median error against the truth)
 
 place:
   enabled: true
@@ -92,6 +96,10 @@ place:
   min_inliers: 25            # PnP inliers of a closure ...
   min_inlier_ratio: 0.3      # ... and inliers over matches (random matches reach a few %)
   ratio: 1.0                 # mutual nearest neighbours only: day/night descriptors rarely pass Lowe's test
+  guided: 4                  # --reference: also verify the reference keyframes up to this many past the last match ...
+  guided_window: 10          # ... while that match is at most this many live keyframes old (0 / 0: retrieval only)
+  guided_min_inliers: 60     # those need this many inliers and this ratio: 114 night/day pairs > 20 m apart
+  guided_min_inlier_ratio: 0.18  # reached at most 56 inliers and 0.16; the right day keyframe 30-147 and 0.08-0.37
   max_error_px: 6.0          # PnP inlier threshold at working size: 3 px of the 96x320 map the place descriptors come from
 
 mapping:

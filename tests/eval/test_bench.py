@@ -213,3 +213,26 @@ def test_features_section_end_to_end(tmp_path, capsys):
     assert "| features | day-night, featnet | AUC global |" in md
     assert "features" in capsys.readouterr().out
     assert any(p.name.startswith("predict_") for p in (out / "logs").iterdir())
+
+
+def test_multisession_rows_and_ratio():
+    from eval.bench_report import multisession_rows
+    run = lambda ate, cross=0: {"ate_sim3": ate, "loop_closures": 4, "cross_session_closures": cross}  # noqa: E731
+    s = {"checkpoint": "demo_xdomain.pt",
+         "seeds": {"0": {"day": run(5.0), "night": run(12.0), "night_with_day": run(6.0, 26)},
+                   "1": {"day": run(4.0), "night": run(8.0), "night_with_day": run(6.0, 30)},
+                   "2": {"day": {"error": "StepError: boom"}, "night": run(9.0),
+                         "night_with_day": {"error": "no day run to localise against"}}}}
+    rows = multisession_rows(s)
+    got = _rows_by(rows, "multisession", "synthetic_night + day, seed 0", "ATE Sim3 [m]")
+    assert got["value"] == 6.0 and "26 cross-session" in got["note"]
+    assert "boom" in _rows_by(rows, "multisession", "synthetic_day, seed 2", "ATE Sim3 [m]")["note"]
+    ratio = _rows_by(rows, "multisession", "synthetic_night, mean over seeds", "ATE with / without the day run")
+    assert ratio["value"] == pytest.approx(12.0 / 20.0) and "2 seeds" in ratio["note"]  # seed 2 has no pair
+    assert "boom" in multisession_rows({"error": "boom"})[0]["note"]
+
+
+def test_multisession_is_asked_for_by_name():
+    from eval.bench import DEFAULT_SECTIONS, SECTIONS
+    assert "multisession" in SECTIONS and "multisession" not in DEFAULT_SECTIONS
+    assert BenchConfig().with_overrides(["slam_seeds=3,4"]).slam_seeds == (3, 4)

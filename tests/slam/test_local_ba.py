@@ -166,3 +166,22 @@ def test_refine_window_without_shared_tracks_does_nothing():
     assert refine_window(kfs[:1], K, LocalBAConfig()) is None
     for kf, T in zip(kfs, poses):
         np.testing.assert_array_equal(kf.T_world_cam, T)
+
+
+def test_bundle_adjust_steps_in_a_small_unit_of_length():
+    """The scene in units 100x smaller (network depth units put points ~0.1 away): LM must converge.
+
+    With gtsam's default damping ceiling (1e5) this start stopped at a median 6.9 px; a synthetic
+    day run's final adjustment took 0 steps and kept every pose."""
+    poses, X = _scene(n_cams=10)
+    cam, pt, uv = _observe(poses, X)
+    rng = np.random.default_rng(3)
+    unit = 1e-2
+    P = [T.copy() for T in poses]
+    for T in P:
+        T[:3, 3] *= unit
+    init = P[:2] + [_perturb(T, 15.0, 3.0 * unit, s) for s, T in enumerate(P[2:])]
+    X0 = X * unit * np.clip(1 + rng.normal(0, 0.3, (len(X), 1)), 0.2, None)
+    out, _, err = bundle_adjust(init, K, cam, pt, uv, X0, 2, LocalBAConfig(iterations=50))
+    assert np.median(err) < 0.5  # the 0.3 px noise
+    assert max(_pose_err(o, t)[1] for o, t in zip(out, P)) < 0.05 * unit

@@ -223,3 +223,15 @@ def test_robotcar_day_night_classical_retrieval():
         assert len(res) == 4 and all(np.isfinite(s) and -1.0 <= s <= 1.0 + 1e-6 for _, s in res)
         ranks.append([k for k, _ in res].index(i) + 1)
     print(f"RobotCar night->day rank of the true place among 4 (mean RootSIFT): {ranks}")
+
+
+def test_sequence_candidates_follow_the_last_match():
+    from slam.place import sequence_candidates
+    order = list(range(100, 120))
+    assert sequence_candidates(order, 105, gap=0, ahead=2, window=5) == [104, 105, 106, 107, 108]
+    assert sequence_candidates(order, 105, gap=3, ahead=2, window=5) == list(range(104, 112))  # widens with the gap
+    assert sequence_candidates(order, 100, gap=0, ahead=1, window=5) == [100, 101, 102]  # clipped at the start
+    assert sequence_candidates(order, 118, gap=2, ahead=4, window=5) == [117, 118, 119]  # and at the end
+    assert sequence_candidates(order, 105, gap=6, ahead=2, window=5) == []  # stale match
+    assert sequence_candidates(order, 105, gap=0, ahead=0, window=5) == []  # off
+    assert sequence_candidates(order, 999, gap=0, ahead=2, window=5) == []  # not a reference keyframe
