@@ -133,6 +133,35 @@ class _Backend:
         return [(k, float("nan")) for k in pl.sequence_candidates(self.ref_order, last.ref_id, gap,
                                                                     int(p["guided"]), int(p["guided_window"]))]
 
+    def _verify(self, kf: Keyframe, cand: Keyframe, guided: bool) -> Optional[tuple[np.ndarray, int]]:
+        """:func:`place.verify_candidate`; candidates proposed by the sequence, not by appearance,
+        must clear the stricter ``place.guided_*`` thresholds."""
+        p = self.cfg["place"]
+        return pl.verify_candidate(kf, cand, match, ratio=p["ratio"], max_error_px=p["max_error_px"],
+                                   min_inliers=p["guided_min_inliers" if guided else "min_inliers"],
+                                   min_inlier_ratio=p["guided_min_inlier_ratio" if guided else "min_inlier_ratio"],
+                                   seed=int(self.cfg["seed"]))
+
+    def _closure_sigmas(self, cand_id: int, n_inliers: int) -> np.ndarray:
+        """Closure noise: a tracking edge's with the same inliers at the candidate's depth, times ``loop_sigma_scale``."""
+        depth = self.kfs[cand_id].feats.kp_depth
+        d = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else 1.0
+        return float(self.cfg["backend"]["loop_sigma_scale"]) * be.noise_from_inliers(
+            n_inliers, self.cfg["place"]["max_error_px"] / 2, self.focal, d)
+
+    def backfill_cross(self, live_session: str) -> int:
+        """Cross-session closures for live keyframes before each match (:func:`place.backward_matches`)."""
+        p = self.cfg["place"]
+        if not self.cross or self.ref_session is None:
+            return 0
+        live_ids = sorted(k for k, kf in self.kfs.items() if kf.session == live_session)
+        found = pl.backward_matches(live_ids, self.ref_order, {c.live_id: c.ref_id for c in self.cross},
+                                    lambda k, c: self._verify(self.kfs[k], self.kfs[c], guided=True),
+                                    int(p["guided"]), int(p["guided_window"]))
+        for k, c, T, n_in in found:
+            self.cross.append(CrossClosure(k, c, T, self._closure_sigmas(c, n_in), n_in))
+        return len(found)
+
     def _closures(self, kf: Keyframe, session: Optional[str], exclude: int) -> list[tuple]:
         p = self.cfg["place"]
         out = []  # the query computes and caches kf's global descriptor (place.keyframe_descriptor)
@@ -144,11 +173,7 @@ class _Backend:
             cand = self.kfs.get(cand_id)
             if cand is None or cand.session == kf.session and session is None and abs(cand_id - kf.kf_id) < exclude:
                 continue
-            guided = not np.isfinite(score)  # proposed by the sequence, not by appearance: see place.guided_*
-            res = pl.verify_candidate(kf, cand, match, ratio=p["ratio"], max_error_px=p["max_error_px"],
-                                      min_inliers=p["guided_min_inliers" if guided else "min_inliers"],
-                                      min_inlier_ratio=p["guided_min_inlier_ratio" if guided else "min_inlier_ratio"],
-                                      seed=int(self.cfg["seed"]))
+            res = self._verify(kf, cand, guided=not np.isfinite(score))
             log.debug("keyframe %d -> %d: score %.3f, %s", kf.kf_id, cand_id, score,
                       "rejected" if res is None else f"{res[1]} inliers")
             if res is not None:
@@ -197,15 +222,12 @@ class _Backend:
         if not p["enabled"]:
             self._add_place(kf)
             return
-        scale = float(self.cfg["backend"]["loop_sigma_scale"])
         live = self._closures(kf, kf.session, exclude=p["exclude_recent"])
         cross = self._closures(kf, self.ref_session, exclude=0) if self.ref_session is not None else []
         cross = sorted(cross, key=lambda h: -h[2])  # retrieved and guided alike: the best-supported one
         for hits, kind in ((live[:1], "loop"), (cross[:1], "cross_session")):
             for cand_id, T_cand_query, n_in, score in hits:
-                depth = self.kfs[cand_id].feats.kp_depth
-                d = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else 1.0
-                sig = scale * be.noise_from_inliers(n_in, p["max_error_px"] / 2, self.focal, d)
+                sig = self._closure_sigmas(cand_id, n_in)
                 if kind == "cross_session":
                     self.cross.append(CrossClosure(kf.kf_id, cand_id, T_cand_query, sig, n_in))
                 if kind == "loop" or not self.cfg["backend"]["session_merge"]:
@@ -367,6 +389,9 @@ def _merge_reference(tracker: Tracker, bk: _Backend, cfg: dict, after: dict) -> 
     and None when there is nothing to merge. Merged keyframes' depths move to the reference's unit."""
     if not bk.cross or not cfg["backend"]["session_merge"]:
         return after, None
+    n = bk.backfill_cross(tracker.session)
+    if n:
+        log.info("%d more cross-session closures walking back from the matches", n)
     merged = bk.merge({k: after[k] for k in tracker.keyframes})
     if merged is None:
         return after, None

@@ -166,6 +166,42 @@ def sequence_candidates(order: list[int], last: int, gap: int, ahead: int, windo
     return list(order[max(0, at - 1):min(len(order), at + 2 + gap + ahead)])
 
 
+def backward_matches(live_ids: list[int], order: list[int], matched: dict[int, int], verify: Callable,
+                     ahead: int, window: int) -> list[tuple[int, int, np.ndarray, int]]:
+    """Matches for the live keyframes before each verified one, walking back along the reference.
+
+    The guided search (:func:`sequence_candidates`) only looks forward, so the stretch of a run
+    before its first match (and after each break of the chain) gets no closure; at the end of the
+    run the same search walks backwards from every match instead.
+
+    Args:
+        live_ids: the live run's keyframe ids in time order.
+        order: the reference's keyframe ids in time order.
+        matched: ``live id -> reference id`` of the verified matches so far.
+        verify: ``verify(live_id, ref_id) -> (T_ref_live, n_inliers) or None``.
+        ahead, window: as in :func:`sequence_candidates` (here: behind).
+
+    Returns:
+        new ``(live id, reference id, T_ref_live, n_inliers)``, the best-supported one per live keyframe.
+    """
+    back, out = order[::-1], []
+    last, gap = None, 0
+    for k in reversed(live_ids):
+        if k in matched:
+            last, gap = matched[k], 0
+            continue
+        if last is None:
+            continue
+        hits = [(c, r) for c in sequence_candidates(back, last, gap, ahead, window) for r in [verify(k, c)] if r]
+        if not hits:
+            gap += 1
+            continue
+        c, (T, n_in) = max(hits, key=lambda h: h[1][1])
+        out.append((k, c, T, n_in))
+        last, gap = c, 0
+    return out
+
+
 def _default_matcher() -> Callable:
     from slam.matching import match
     return match

@@ -235,3 +235,24 @@ def test_sequence_candidates_follow_the_last_match():
     assert sequence_candidates(order, 105, gap=6, ahead=2, window=5) == []  # stale match
     assert sequence_candidates(order, 105, gap=0, ahead=0, window=5) == []  # off
     assert sequence_candidates(order, 999, gap=0, ahead=2, window=5) == []  # not a reference keyframe
+
+
+def test_backward_matches_walk_back_from_each_match():
+    from slam.place import backward_matches
+    order = list(range(100, 130))
+    truth = {k: 100 + 2 * k for k in range(12)}  # live keyframe k shows reference keyframe 100 + 2k
+    calls = []
+
+    def verify(k, c):
+        calls.append((k, c))
+        return (np.eye(4), 80 - abs(c - truth[k])) if abs(c - truth[k]) <= 1 else None
+
+    got = backward_matches(list(range(12)), order, {8: truth[8]}, verify, ahead=3, window=2)
+    assert [(k, c) for k, c, _, _ in got] == [(k, truth[k]) for k in range(7, -1, -1)]  # best-supported, back to 0
+    assert all(k < 8 for k, _ in calls)  # nothing after the last match, nothing for matched keyframes
+    assert all(n == 80 for *_, n in got)
+    # a chain that breaks: live keyframes 5..3 show nothing; the walk gives up after `window` misses
+    blind = lambda k, c: None if 2 <= k <= 5 else verify(k, c)  # noqa: E731
+    got = backward_matches(list(range(12)), order, {8: truth[8]}, blind, ahead=3, window=2)
+    assert [k for k, *_ in got] == [7, 6]
+    assert backward_matches(list(range(5)), order, {}, verify, 3, 2) == []  # no match: nothing to walk from
