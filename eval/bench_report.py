@@ -118,14 +118,16 @@ def multisession_rows(s: dict) -> list[dict]:
     for seed, per in s.get("seeds", {}).items():
         for key, case in runs:
             m = per.get(key, {})
-            note = _err(m) or f"{m.get('loop_closures')} loop / {m.get('cross_session_closures')} cross-session closures"
+            note = _err(m) or (f"{m.get('loop_closures')} loop / {m.get('cross_session_closures')} "
+                               "cross-session closures")
             out.append(row("multisession", f"{case}, seed {seed}", "ATE Sim3 [m]", m.get("ate_sim3"), note))
     pairs = [(p["night"].get("ate_sim3"), p["night_with_day"].get("ate_sim3")) for p in s.get("seeds", {}).values()
              if not _err(p.get("night", {})) and not _err(p.get("night_with_day", {}))]
     pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
     if pairs:
+        ratio = sum(b for _, b in pairs) / sum(a for a, _ in pairs)
         out.append(row("multisession", "synthetic_night, mean over seeds", "ATE with / without the day run",
-                       sum(b for _, b in pairs) / sum(a for a, _ in pairs), f"{len(pairs)} seeds; < 1: the reference helps"))
+                       ratio, f"{len(pairs)} seeds; < 1: the reference helps"))
     return out
 
 

@@ -143,7 +143,8 @@ class _Backend:
                                    seed=int(self.cfg["seed"]))
 
     def _closure_sigmas(self, cand_id: int, n_inliers: int) -> np.ndarray:
-        """Closure noise: a tracking edge's with the same inliers at the candidate's depth, times ``loop_sigma_scale``."""
+        """Closure noise: a tracking edge's with the same inliers at the candidate's depth, times
+        ``backend.loop_sigma_scale``."""
         depth = self.kfs[cand_id].feats.kp_depth
         d = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else 1.0
         return float(self.cfg["backend"]["loop_sigma_scale"]) * be.noise_from_inliers(
