@@ -314,10 +314,10 @@ class PoseGraph:
         """Every relative-pose factor as ``(kind, i, j, T_i_j (4, 4), noise model)``, closures under
         the graph's robust kernel: the pose graph's constraints, for a solver that adds its own."""
         out = []
-        for kind, i, j, meas, sig in self._edges:
+        for kind, i, j, T, sig in self.edges():
             base = gtsam.noiseModel.Diagonal.Sigmas(sig)
             robust = kind in ("loop", "cross_session")
-            out.append((kind, i, j, meas.matrix(), _robust(base, self.robust, self.robust_param) if robust else base))
+            out.append((kind, i, j, T, _robust(base, self.robust, self.robust_param) if robust else base))
         return out
 
     @property

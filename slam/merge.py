@@ -94,10 +94,16 @@ def robust_similarity(live: list[np.ndarray], implied: list[np.ndarray], min_spr
     return sim, keep
 
 
+def scaled_pose(T: np.ndarray, s: float) -> np.ndarray:
+    """(4, 4) float64 copy of ``T`` with its translation times ``s`` (a relative pose in a unit 1/s as long)."""
+    out = np.array(T, np.float64)
+    out[:3, 3] *= s
+    return out
+
+
 def scaled_edge(T_i_j: np.ndarray, sigmas: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
     """A relative pose and its sigmas in units ``s`` times larger: translation and its sigmas scale, rotation not."""
-    T = np.array(T_i_j, np.float64)
-    T[:3, 3] *= s
+    T = scaled_pose(T_i_j, s)
     sig = np.array(sigmas, np.float64)
     sig[3:] *= s
     return T, sig

@@ -28,7 +28,7 @@ from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .matching import match
-from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions
+from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions, scaled_pose
 from .tracker import Tracker, TrackerConfig
 from .types import Keyframe
 
@@ -351,7 +351,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         after = before
     after, merge_scale = _merge_reference(tracker, bk, cfg, after)
     s = 1.0 if merge_scale is None else merge_scale
-    frame_to_kf = [(r.ref_kf, _scaled(r.T_ref_cam, s)) for r in tracker.results]
+    frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
     graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
     live_after = _global_adjust(tracker, bk, cfg, K, after)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
@@ -398,13 +398,6 @@ def _merge_reference(tracker: Tracker, bk: _Backend, cfg: dict, after: dict) -> 
         return after, None
     _rescale_depth(tracker.keyframes.values(), merged[0].s)
     return merged[1], merged[0].s
-
-
-def _scaled(T: np.ndarray, s: float) -> np.ndarray:
-    """``T`` with its translation times ``s``."""
-    out = np.array(T, np.float64)
-    out[:3, 3] *= s
-    return out
 
 
 def _rescale_depth(keyframes, s: float) -> None:
