@@ -5,7 +5,7 @@ appearance, then also along the reference's sequence from the last match) but on
 end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge), before the
 final bundle adjustment.
 
-Kept apart from the CLI (slam.run) so tests and benchmarks can call :func:`run_sequence` directly.
+The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run) so tests and benchmarks can call :func:`run_sequence` directly.
 """
 from __future__ import annotations
 
@@ -22,13 +22,12 @@ from defeat.data.errors import DatasetError
 from defeat.data.sequence import Sequence, scale_intrinsics
 
 from . import backend as be
-from . import place as pl
 from .classical import FeatureSource
 from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
-from .matching import match
-from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions, scaled_pose
+from .merge import scaled_pose
+from .run_graph import RunGraph
 from .tracker import Tracker, TrackerConfig
 from .types import Keyframe
 
@@ -82,162 +81,6 @@ def tracker_config(cfg: dict) -> TrackerConfig:
                          local_ba=LocalBAConfig(**cfg["local_ba"]))
 
 
-class _Backend:
-    """Pose graph + place database of one run (and its optional reference session)."""
-
-    def __init__(self, cfg: dict, K: np.ndarray, reference: Optional[tuple[list[Keyframe], dict]] = None) -> None:
-        self.cfg = cfg
-        self.focal = float(K[0, 0])
-        b = cfg["backend"]
-        self.graph = be.PoseGraph(robust=b["robust"], robust_param=b["robust_param"])
-        self.db = pl.PlaceDatabase()
-        self.ref_session: Optional[str] = None
-        self.kfs: dict[int, Keyframe] = {}
-        self.first_live: Optional[int] = None
-        self.cross: list[CrossClosure] = []  # held for the merge at the end (backend.session_merge)
-        self.ref_poses: dict[int, np.ndarray] = {}
-        self.ref_order: list[int] = []
-        if reference is not None:
-            kfs, poses = reference
-            self.ref_poses = {kf.kf_id: np.asarray(poses[kf.kf_id], np.float64) for kf in kfs}
-            self.ref_order = sorted(self.ref_poses)
-            for kf in kfs:
-                kf.T_world_cam = np.asarray(poses[kf.kf_id], np.float64)
-                self.graph.add_keyframe(kf.kf_id, kf.T_world_cam, fixed=True)
-                self._add_place(kf)
-            self.ref_session = kfs[0].session if kfs else None
-
-    def _add_place(self, kf: Keyframe) -> None:
-        pl.keyframe_descriptor(kf)  # cached on kf.feats before the map it pools is dropped
-        kf.feats.dense = None  # pooled into global_desc; the full map would cost MBs per keyframe
-        self.db.add(kf)
-        self.kfs[kf.kf_id] = kf
-
-    def relocalise(self, kf: Keyframe) -> Optional[np.ndarray]:
-        """``T_world_cam`` of a live frame in the reference's world, from a verified retrieval, or None."""
-        if self.ref_session is None:
-            return None
-        hit = self._closures(kf, self.ref_session, exclude=0)
-        if not hit:
-            return None
-        cand_id, T_cand_query, _, _ = hit[0]
-        return self.kfs[cand_id].T_world_cam @ T_cand_query
-
-    def _guided(self, kf: Keyframe) -> list[tuple[int, float]]:
-        """Reference keyframes around the last cross-session match (:func:`place.sequence_candidates`), score NaN."""
-        p = self.cfg["place"]
-        if not self.cross:
-            return []
-        last = self.cross[-1]
-        gap = sum(1 for k, other in self.kfs.items() if other.session == kf.session and k > last.live_id)
-        return [(k, float("nan")) for k in pl.sequence_candidates(self.ref_order, last.ref_id, gap,
-                                                                    int(p["guided"]), int(p["guided_window"]))]
-
-    def _verify(self, kf: Keyframe, cand: Keyframe, guided: bool) -> Optional[tuple[np.ndarray, int]]:
-        """:func:`place.verify_candidate`; candidates proposed by the sequence, not by appearance,
-        must clear the stricter ``place.guided_*`` thresholds."""
-        p = self.cfg["place"]
-        return pl.verify_candidate(kf, cand, match, ratio=p["ratio"], max_error_px=p["max_error_px"],
-                                   min_inliers=p["guided_min_inliers" if guided else "min_inliers"],
-                                   min_inlier_ratio=p["guided_min_inlier_ratio" if guided else "min_inlier_ratio"],
-                                   seed=int(self.cfg["seed"]))
-
-    def _closure_sigmas(self, cand_id: int, n_inliers: int) -> np.ndarray:
-        """Closure noise: a tracking edge's with the same inliers at the candidate's depth, times
-        ``backend.loop_sigma_scale``."""
-        depth = self.kfs[cand_id].feats.kp_depth
-        d = float(np.nanmedian(depth)) if depth is not None and np.isfinite(depth).any() else 1.0
-        return float(self.cfg["backend"]["loop_sigma_scale"]) * be.noise_from_inliers(
-            n_inliers, self.cfg["place"]["max_error_px"] / 2, self.focal, d)
-
-    def backfill_cross(self, live_session: str) -> int:
-        """Cross-session closures for live keyframes before each match (:func:`place.backward_matches`)."""
-        p = self.cfg["place"]
-        if not self.cross or self.ref_session is None:
-            return 0
-        live_ids = sorted(k for k, kf in self.kfs.items() if kf.session == live_session)
-        found = pl.backward_matches(live_ids, self.ref_order, {c.live_id: c.ref_id for c in self.cross},
-                                    lambda k, c: self._verify(self.kfs[k], self.kfs[c], guided=True),
-                                    int(p["guided"]), int(p["guided_window"]))
-        for k, c, T, n_in in found:
-            self.cross.append(CrossClosure(k, c, T, self._closure_sigmas(c, n_in), n_in))
-        return len(found)
-
-    def _closures(self, kf: Keyframe, session: Optional[str], exclude: int) -> list[tuple]:
-        p = self.cfg["place"]
-        out = []  # the query computes and caches kf's global descriptor (place.keyframe_descriptor)
-        found = self.db.query(kf, exclude_recent=exclude, top_k=p["top_k"], session=session, min_score=p["min_score"])
-        if session is not None and session == self.ref_session:
-            seen = {c for c, _ in found}
-            found += [(c, sc) for c, sc in self._guided(kf) if c not in seen]
-        for cand_id, score in found:
-            cand = self.kfs.get(cand_id)
-            if cand is None or cand.session == kf.session and session is None and abs(cand_id - kf.kf_id) < exclude:
-                continue
-            res = self._verify(kf, cand, guided=not np.isfinite(score))
-            log.debug("keyframe %d -> %d: score %.3f, %s", kf.kf_id, cand_id, score,
-                      "rejected" if res is None else f"{res[1]} inliers")
-            if res is not None:
-                out.append((cand_id, res[0], res[1], score))
-        return out
-
-    def add_keyframe(self, kf: Keyframe, soft_anchor: bool) -> None:
-        first = self.first_live is None
-        if first:
-            self.first_live = kf.kf_id
-        if first and soft_anchor:
-            self.graph.add_keyframe(kf.kf_id, kf.T_world_cam,
-                                    prior_sigmas=np.asarray(self.cfg["backend"]["reference_prior_sigmas"], float))
-        else:
-            self.graph.add_keyframe(kf.kf_id, kf.T_world_cam, fixed=first)
-
-    def add_edge(self, e: dict) -> None:
-        if e["kind"] == "prior":
-            self.graph.add_pose_prior(e["i"], e["j"], e["T_i_j"], np.asarray(self.cfg["backend"]["prior_sigmas"], float))
-        else:
-            rmse = e["rmse_px"] if np.isfinite(e["rmse_px"]) else float(self.cfg["tracker"]["pnp_max_error"])
-            depth = e["depth_median"] if np.isfinite(e["depth_median"]) and e["depth_median"] > 0 else 1.0
-            sig = be.noise_from_inliers(max(e["n_inliers"], 1), rmse, self.focal, depth)
-            self.graph.add_odometry(e["i"], e["j"], e["T_i_j"], sig)
-
-    def merge(self, live: dict[int, np.ndarray]) -> Optional[tuple[Similarity, dict[int, np.ndarray]]]:
-        """Bring the live session, solved alone (``live``), into the reference world with the held
-        cross-session closures (slam.merge); the merged graph replaces the live one. None: nothing to merge."""
-        b = self.cfg["backend"]
-        mc = MergeConfig(float(b["merge_min_spread"]), float(b["merge_robust_param"]),
-                         float(b["merge_live_sigma_scale"]))
-        try:
-            out = merge_sessions(self.graph, live, self.ref_poses, self.cross, mc)
-        except RuntimeError as e:  # gtsam failed on the merged graph: the live session stays on its own
-            log.warning("merging into the reference failed (%s); the run keeps its own frame", str(e).strip()[:200])
-            return None
-        if out is None:
-            return None
-        sim, poses, self.graph = out
-        log.info("merged into the reference: scale %.4g, %d cross-session closures", sim.s, self.graph.n_cross_session)
-        return sim, poses
-
-    def detect_closures(self, kf: Keyframe) -> None:
-        """Loop closures within the live session and cross-session closures to the reference."""
-        p = self.cfg["place"]
-        if not p["enabled"]:
-            self._add_place(kf)
-            return
-        live = self._closures(kf, kf.session, exclude=p["exclude_recent"])
-        cross = self._closures(kf, self.ref_session, exclude=0) if self.ref_session is not None else []
-        cross = sorted(cross, key=lambda h: -h[2])  # retrieved and guided alike: the best-supported one
-        for hits, kind in ((live[:1], "loop"), (cross[:1], "cross_session")):
-            for cand_id, T_cand_query, n_in, score in hits:
-                sig = self._closure_sigmas(cand_id, n_in)
-                if kind == "cross_session":
-                    self.cross.append(CrossClosure(kf.kf_id, cand_id, T_cand_query, sig, n_in))
-                if kind == "loop" or not self.cfg["backend"]["session_merge"]:
-                    self.graph.add_loop(cand_id, kf.kf_id, T_cand_query, sig, kind=kind)
-                log.info("keyframe %d: %s closure with keyframe %d (%d inliers, score %.2f)",
-                         kf.kf_id, kind, cand_id, n_in, score)
-        self._add_place(kf)
-
-
 def _load_chunk(seq: Sequence, idx: list[int], hw: tuple[int, int]) -> list[tuple[int, Optional[np.ndarray], str]]:
     """(index, (h, w, 3) float32 image or None, warning) for each frame of the chunk."""
     out = []
@@ -281,7 +124,7 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     session = session or seq.name
     if reference is not None and reference[0] and reference[0][0].session == session:
         session = session + "#live"
-    bk = _Backend(cfg, K, reference)
+    bk = RunGraph(cfg, K, reference)
     chunk = max(1, int(cfg["frontend"]["chunk"]))
     t0 = time.perf_counter()
     # the networks get every core; matching, RANSAC and the graph work on small matrices where a
@@ -366,7 +209,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe])
 
 
-def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, after: dict) -> dict[int, np.ndarray]:
+def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict) -> dict[int, np.ndarray]:
     """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``;
     returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails)."""
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
@@ -385,7 +228,7 @@ def _global_adjust(tracker: Tracker, bk: _Backend, cfg: dict, K: np.ndarray, aft
     return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}
 
 
-def _merge_reference(tracker: Tracker, bk: _Backend, cfg: dict, after: dict) -> tuple[dict, Optional[float]]:
+def _merge_reference(tracker: Tracker, bk: RunGraph, cfg: dict, after: dict) -> tuple[dict, Optional[float]]:
     """Keyframe poses after the session merge (``backend.session_merge``) and its scale, or ``after``
     and None when there is nothing to merge. Merged keyframes' depths move to the reference's unit."""
     if not bk.cross or not cfg["backend"]["session_merge"]:
@@ -441,7 +284,7 @@ def _u8(img: np.ndarray) -> np.ndarray:
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def _drain(tracker: Tracker, bk: _Backend, source: FeatureSource, soft_anchor: bool) -> None:
+def _drain(tracker: Tracker, bk: RunGraph, source: FeatureSource, soft_anchor: bool) -> None:
     """Hand the tracker's new keyframes and edges to the back end; adopt the iSAM2 estimate."""
     if not tracker.new_keyframes and not tracker.new_edges:
         return
