@@ -47,7 +47,9 @@ tracker:
   init_min_parallax_px: 15.0 # monocular initialisation
   init_min_points: 60
   init_max_frames: 30
-  min_triangulation_deg: 0.5
+  min_triangulation_deg: 0.5  # monocular: new keyframe depths from matches with this parallax ...
+  weak_triangulation_deg: 0.5  # ... or, where that leaves fewer than min_depth_points, down to this
+  min_depth_points: 150
   rescale_triangulation: false  # monocular: pin new triangulations to the reference's scale
   densify_min_deg: 2.0       # monocular: tracked frames triangulate the keyframe's depth-less matches at this parallax
   ransac_max_trials: 20000   # essential-matrix RANSAC samples at most (pycolmap's default, 100000, took half the defeat run)

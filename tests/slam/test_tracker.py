@@ -223,3 +223,42 @@ def test_long_outage_keeps_poses_on_so3():
 
     assert orth(tr._velocity) < 1e-12
     assert max(orth(r.T_world_cam) for r in tr.results) < 1e-5
+
+
+def _true_parallax_deg(K, kp_r, z_r, T_cur_ref):
+    """Angle between the two viewing rays of each point, from the true points (independent of the tracker)."""
+    X = np.c_[(kp_r - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(kp_r))] * z_r[:, None]
+    centre_cur = -T_cur_ref[:3, :3].T @ T_cur_ref[:3, 3]
+    a, b = X, X - centre_cur
+    cos = (a * b).sum(1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_new_keyframe_depth_keeps_well_conditioned_triangulations():
+    """Depths only where the parallax reaches min_triangulation_deg, topped up by the best-conditioned
+    weaker ones to min_depth_points; the points already known count towards that number."""
+    K, kp_r, kp_c, z_r, T_true = _two_view(seed=2)
+    par = _true_parallax_deg(K, kp_r, z_r, T_true)
+    t = float(np.median(par))
+    z_cur = (np.c_[(kp_r - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(kp_r))] * z_r[:, None]) @ T_true[:3, :3].T \
+        + T_true[:3, 3]
+    clear = np.abs(par - t) > 0.1  # the noise moves the measured angle by a few hundredths of a degree
+    none_known = np.zeros(len(kp_r), bool)
+
+    tr = Tracker(K, (192, 640), TrackerConfig(min_triangulation_deg=t, weak_triangulation_deg=0.5, min_depth_points=0))
+    z = tr._conditioned_depth(T_true, kp_r, kp_c, none_known)
+    np.testing.assert_array_equal(np.isfinite(z)[clear], (par >= t)[clear])
+    assert np.median(np.abs(z[np.isfinite(z)] / z_cur[np.isfinite(z), 2] - 1)) < 0.03  # 0.2 px noise at 400 px focal
+
+    n_strong = int(np.isfinite(z).sum())
+    tr.cfg.min_depth_points = n_strong + 40
+    z2 = tr._conditioned_depth(T_true, kp_r, kp_c, none_known)
+    assert int(np.isfinite(z2).sum()) == n_strong + 40
+    added = np.isfinite(z2) & ~np.isfinite(z)
+    left = ~np.isfinite(z2)
+    assert par[added].min() >= par[left].max() - 0.1  # the best-conditioned of the weak ones
+
+    known = np.zeros(len(kp_r), bool)
+    known[np.flatnonzero(~np.isfinite(z))[:40]] = True  # 40 weak points have a depth from the reference already
+    z3 = tr._conditioned_depth(T_true, kp_r, kp_c, known)
+    assert int(np.isfinite(z3).sum()) == n_strong and not np.isfinite(z3[known]).any()
