@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 
@@ -235,7 +235,8 @@ class Tracker:
         return np.where(keep, z, np.nan)
 
     def _triangulated_depth(self, T: np.ndarray, kp_r: np.ndarray, kp_c: np.ndarray,
-                            min_deg: Optional[float] = None, with_parallax: bool = False):
+                            min_deg: Optional[float] = None, with_parallax: bool = False
+                            ) -> Union[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """(N,) depth in the *current* camera of matches triangulated with ``T_cur_ref``; NaN where
         the parallax is below ``min_deg`` (default ``min_triangulation_deg``) or either reprojection
         exceeds the PnP threshold. With ``with_parallax`` also the (N,) parallax in degrees (0 where NaN)."""
