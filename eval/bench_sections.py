@@ -301,7 +301,6 @@ def section_ablation(ctx: BenchContext) -> dict:
     return res
 
 
-
 def _session_entry(m: dict) -> dict:
     keys = ("ate_sim3", "ate_sim3_pose_graph", "loop_closures", "cross_session_closures", "merge_scale",
             "tracking_failures", "fps", "frames")

@@ -5,7 +5,8 @@ appearance, then also along the reference's sequence from the last match) but on
 end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge), before the
 final bundle adjustment.
 
-The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run) so tests and benchmarks can call :func:`run_sequence` directly.
+The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run)
+so tests and benchmarks can call :func:`run_sequence` directly.
 """
 from __future__ import annotations
 

@@ -213,7 +213,7 @@ class Tracker:
 
     def _conditioned_depth(self, T: np.ndarray, kp_r: np.ndarray, kp_c: np.ndarray, known: np.ndarray) -> np.ndarray:
         """(N,) triangulated depth in the current camera where the parallax reaches
-        ``min_triangulation_deg``; NaN elsewhere.
+        ``min_triangulation_deg``, plus the top-up below; NaN elsewhere.
 
         Why: a new keyframe's depths carry the scale on to the next, and a depth triangulated at a
         small angle turns the step's rotation and pixel errors into depth error in proportion to
