@@ -162,6 +162,24 @@ def triangulate(T_cur_ref: np.ndarray, kp_ref: np.ndarray, kp_cur: np.ndarray, K
     return X
 
 
+def sampson_distance(T_cur_ref: np.ndarray, kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) Sampson distance in pixels of matches ``(N, 2)`` under the relative pose ``T_cur_ref``.
+
+    The first-order distance of a match from the epipolar constraint, in the pixels of both images
+    together; it needs no depth, so it also checks matches of points that were never triangulated.
+    """
+    R, t = T_cur_ref[:3, :3], T_cur_ref[:3, 3]
+    t_x = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    K_inv = np.linalg.inv(K)
+    F = K_inv.T @ t_x @ R @ K_inv
+    x1 = np.c_[np.asarray(kp_ref, np.float64), np.ones(len(kp_ref))]
+    x2 = np.c_[np.asarray(kp_cur, np.float64), np.ones(len(kp_cur))]
+    Fx1, Ftx2 = x1 @ F.T, x2 @ F
+    num = np.einsum("ij,ij->i", x2, Fx1) ** 2
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-300))
+
+
 def parallax_deg(T_cur_ref: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
     """(N,) angle in degrees between the two viewing rays of each reference-frame point."""
     c_cur = -T_cur_ref[:3, :3].T @ T_cur_ref[:3, 3]  # current camera centre in the reference frame

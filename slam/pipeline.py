@@ -29,6 +29,7 @@ from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .merge import scaled_pose
 from .run_graph import RunGraph
+from .track_linking import TrackLinkingConfig, link_tracks
 from .tracker import Tracker, TrackerConfig
 from .types import Keyframe
 
@@ -217,6 +218,11 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
+    link = TrackLinkingConfig(**cfg["track_linking"])
+    if link.enabled and cfg["global_ba"]["enabled"]:
+        st = link_tracks(live, K, tracker.hw, link)
+        log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
+                 st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
     try:
         stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, GlobalBAConfig(**cfg["global_ba"]),
                            LocalBAConfig(**cfg["local_ba"]))

@@ -72,6 +72,16 @@ local_ba:                    # sliding-window bundle adjustment at each new keyf
   max_error_px: 4.0          # observations off by more afterwards leave their track
   max_depth: 80.0
 
+track_linking:               # before global_ba: match keyframes min_gap..max_gap apart, join their tracks (slam.track_linking)
+  enabled: false             # on in kitti_sift.yaml (KITTI 07 SIFT ATE 0.22 -> 0.15 m); ORB's matches made it worse (0.24 -> 0.29 m)
+  min_gap: 2
+  max_gap: 12
+  radius: 15.0               # px around the position the poses and depth predict
+  ratio: 0.9
+  max_epipolar_px: 1.5       # Sampson distance
+  max_reproj_px: 4.0
+  min_overlap: 30            # keypoints with depth predicted in view, else the pair is skipped
+
 global_ba:                   # at the end: all live keyframes and tracks, with the pose graph's closures (gtsam)
   enabled: true
   iterations: 15

@@ -142,3 +142,18 @@ def test_keyframe_reason_counts():
 
     got = _reason_counts(["first keyframe", "inliers 30", "inliers 12", "parallax 90.0px", "20 frames", ""])
     assert got == {"first": 1, "inliers": 2, "parallax": 1, "frames": 1, "?": 1}
+
+
+def test_sift_with_track_linking(tmp_path, caplog):
+    """configs/slam/kitti_sift.yaml end to end: the final adjustment runs on the linked tracks."""
+    _need_data()
+    cfg = Path(__file__).resolve().parents[2] / "configs" / "slam" / "kitti_sift.yaml"
+    with caplog.at_level("INFO", logger="slam.pipeline"):
+        rc = main(["--sequence", "kitti_07", "--data-root", str(DATA), "--max-frames", "20", "--out", str(tmp_path),
+                   "--frontend", "sift", "--config", str(cfg), "--quiet", "--set", "frontend.max_width=613"])
+    assert rc == 0
+    linked = [r.getMessage() for r in caplog.records if r.getMessage().startswith("track linking:")]
+    assert len(linked) == 1 and " 0 matches" not in linked[0], linked
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["config"]["track_linking"]["enabled"] is True
+    assert np.isfinite(m["ate_sim3"]) and m["ate_sim3"] < 0.5
