@@ -219,7 +219,7 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
         kf.T_world_cam = after[kf.kf_id]
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])
-    if link.enabled and cfg["global_ba"]["enabled"]:
+    if link.enabled and cfg["global_ba"]["enabled"] and len(live) <= cfg["global_ba"]["max_keyframes"]:
         st = link_tracks(live, K, tracker.hw, link)
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
                  st["pairs"], st["matches"], st["conflicts"], st["mean_length"])

@@ -116,6 +116,8 @@ def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], c
     unjoined), ``mean_length`` (observations per track after) and ``next_id`` (first free id).
     """
     n = len(keyframes)
+    if n < 2:
+        return {"pairs": 0, "matches": 0, "conflicts": 0, "mean_length": 0.0, "next_id": int(next_id or 0)}
     landmarks = [ensure_landmarks(kf) for kf in keyframes]
     if next_id is None:
         next_id = 1 + max((int(lm.max()) for lm in landmarks if len(lm)), default=-1)

@@ -184,3 +184,13 @@ def test_link_tracks_joins_tracks_the_tracker_split():
             common, ia, ib = np.intersect1d(kf.landmarks, kfs[other].landmarks, return_indices=True)
             assert np.array_equal(point_of[c][ia], point_of[other][ib])
     assert stats["mean_length"] > 1.5 * before
+
+
+def test_link_tracks_without_pairs_changes_nothing():
+    a, b, _ = _two_keyframes()
+    a.landmarks = np.arange(len(a.feats), dtype=np.int64)
+    assert link_tracks([a], K, HW, TrackLinkingConfig())["matches"] == 0
+    assert np.array_equal(a.landmarks, np.arange(len(a.feats)))
+    b.landmarks = np.full(len(b.feats), -1, np.int64)
+    stats = link_tracks([a, b], K, HW, TrackLinkingConfig())  # one apart: below min_gap, not matched
+    assert stats["pairs"] == 0 and np.all(b.landmarks == -1) and np.array_equal(a.landmarks, np.arange(len(a.feats)))
