@@ -69,6 +69,8 @@ def accuracy_rows(s: dict) -> list[dict]:
         for fe in fes:
             m = per[fe]
             note = _err(m) or (f"{m.get('frames')} frames, {m.get('fps', 0) or 0:.2f} fps" if m.get("frames") else "")
+            if m.get("config") and not _err(m):
+                note = f"{note}, {m['config']}" if note else m["config"]
             case = f"{name}, {fe}"
             out += [row("accuracy", case, "ATE Sim3 [m]", m.get("ate_sim3"), note),
                     row("accuracy", case, "RPE trans [m]", m.get("rpe_trans")),

@@ -16,6 +16,10 @@ from .bench_runner import Runner, StepError, ensure_synthetic, parse_json_stdout
 FRONTENDS = ("defeat", "orb", "sift", "posenet")
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
 FRAME_TIME_KEYS = ("frame_seconds", "frame_times", "per_frame_seconds")
+# the SLAM config each (sequence, front end) runs with in the accuracy section: the ones the README's
+# KITTI numbers come from; everything else runs on configs/slam/default.yaml
+SLAM_CONFIGS = {("kitti_07", "sift"): "kitti_sift.yaml", ("kitti_07", "orb"): "kitti.yaml"}
+SLAM_CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "slam"
 FRAME_TIME_FILES = ("frame_times.txt", "frame_seconds.txt", "timings.txt")
 
 
@@ -199,9 +203,20 @@ def section_accuracy(ctx: BenchContext) -> dict:
             if fe == "defeat" and ck is None:
                 row[fe] = {"error": f"StepError: checkpoint {ctx.checkpoint} not found"}
                 continue
+            config = accuracy_config(name, fe)
+            extra = ("--config", config) if config is not None else ()
             row[fe] = guarded(lambda: _accuracy_entry(slam_run(
-                ctx, sequence, fe, ctx.work / "accuracy" / name / fe, ck, max_frames, log=f"slam_{name}_{fe}")))
+                ctx, sequence, fe, ctx.work / "accuracy" / name / fe, ck, max_frames, log=f"slam_{name}_{fe}",
+                extra=extra)))
+            if "error" not in row[fe]:
+                row[fe]["config"] = config.name if config is not None else "default.yaml"
     return out
+
+
+def accuracy_config(sequence: str, frontend: str) -> Path | None:
+    """The SLAM config file the accuracy section runs ``frontend`` on ``sequence`` with (None: the default)."""
+    name = SLAM_CONFIGS.get((sequence, frontend))
+    return SLAM_CONFIG_DIR / name if name else None
 
 
 def guarded_sequences(ctx: BenchContext) -> dict:

@@ -22,6 +22,8 @@ SECTIONS = {
              "cost_s": {"100": 0.1, "1000": 0.12}, "growth": 1.2},
     "accuracy": {"kitti_07": {"defeat": {"ate_sim3": 1.5, "rpe_trans": 0.1, "rpe_rot_deg": 0.2, "frames": 160,
                                          "fps": 3.0},
+                              "sift": {"ate_sim3": 0.12, "rpe_trans": 0.02, "rpe_rot_deg": 0.1, "frames": 160,
+                                       "fps": 2.0, "config": "kitti_sift.yaml"},
                               "orb": {"error": "StepError: slam.run exited 1: boom | bang"}},
                  "synthetic_night": {"posenet": {"ate_sim3": 4.0, "rpe_trans": 0.3, "rpe_rot_deg": 0.5}}},
     "ablation": {"depth": {"full": {"day": {"abs_rel": 0.1, "a1": 0.9, "n_images": 5}},
@@ -46,6 +48,7 @@ def test_rows_aggregate_every_section():
     assert _rows_by(rows, "long drive", "1100 synthetic frames 96x320, orb", "late / early per-frame cost"
                     )["value"] == 1.2
     assert _rows_by(rows, "accuracy", "kitti_07, defeat", "ATE Sim3 [m]")["value"] == 1.5
+    assert _rows_by(rows, "accuracy", "kitti_07, sift", "ATE Sim3 [m]")["note"] == "160 frames, 2.00 fps, kitti_sift.yaml"
     failed = _rows_by(rows, "accuracy", "kitti_07, orb", "ATE Sim3 [m]")
     assert failed["value"] is None and "boom" in failed["note"]
     assert _rows_by(rows, "ablation", "full model, depth, day", "a1")["value"] == 0.9
@@ -236,3 +239,13 @@ def test_multisession_is_asked_for_by_name():
     from eval.bench import DEFAULT_SECTIONS, SECTIONS
     assert "multisession" in SECTIONS and "multisession" not in DEFAULT_SECTIONS
     assert BenchConfig().with_overrides(["slam_seeds=3,4"]).slam_seeds == (3, 4)
+
+
+def test_accuracy_section_runs_kitti_on_the_tuned_configs():
+    from eval.bench_sections import accuracy_config
+    from slam.config import load_config  # the test may use slam; eval itself does not
+    sift, orb = accuracy_config("kitti_07", "sift"), accuracy_config("kitti_07", "orb")
+    assert sift.name == "kitti_sift.yaml" and orb.name == "kitti.yaml"
+    assert load_config(sift)["track_linking"]["enabled"] is True
+    assert load_config(orb)["track_linking"]["enabled"] is False
+    assert accuracy_config("kitti_07", "defeat") is None and accuracy_config("synthetic_day", "sift") is None
