@@ -73,7 +73,7 @@ local_ba:                    # sliding-window bundle adjustment at each new keyf
   max_depth: 80.0
 
 track_linking:               # before global_ba: match keyframes min_gap..max_gap apart, join their tracks (slam.track_linking)
-  enabled: false             # on in kitti_sift.yaml (KITTI 07 SIFT ATE 0.22 -> 0.15 m); ORB's matches made it worse (0.24 -> 0.29 m)
+  enabled: false             # on in kitti_sift.yaml (KITTI 07 SIFT ATE 0.22 -> 0.15 m) and kitti.yaml (ORB, stricter: 0.29 -> 0.28 m)
   min_gap: 2
   max_gap: 12
   radius: 15.0               # px around the position the poses and depth predict

@@ -1,5 +1,6 @@
 # Denser keyframes for real driving (KITTI): better accuracy, about half the speed of default.yaml.
-# KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2): ORB 0.244 / 0.323 / 0.294 m; SIFT 0.40-0.44 m (use kitti_sift.yaml: 0.20-0.25 m).
+# KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2): ORB 0.236 / 0.305 / 0.286 m (without track_linking
+# 0.244 / 0.323 / 0.294 m); SIFT 0.40-0.44 m (use kitti_sift.yaml: 0.12-0.17 m).
 # python -m slam.run --sequence kitti_07 --data-root ../shared/data --frontend orb --config configs/slam/kitti.yaml
 keyframe:
   min_inliers: 60
@@ -7,3 +8,9 @@ keyframe:
   max_distance_ratio: 0.15
 tracker:
   extra_edges: 2
+# ORB's long-range matches need a stricter ratio and a tighter search than SIFT's (kitti_sift.yaml keeps
+# 0.9 / 15 px: at 0.7 / 8 px SIFT got worse, 0.12 / 0.15 -> 0.20 / 0.22 m at seeds 0 / 1)
+track_linking:
+  enabled: true
+  ratio: 0.7
+  radius: 8.0

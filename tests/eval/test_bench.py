@@ -247,5 +247,5 @@ def test_accuracy_section_runs_kitti_on_the_tuned_configs():
     sift, orb = accuracy_config("kitti_07", "sift"), accuracy_config("kitti_07", "orb")
     assert sift.name == "kitti_sift.yaml" and orb.name == "kitti.yaml"
     assert load_config(sift)["track_linking"]["enabled"] is True
-    assert load_config(orb)["track_linking"]["enabled"] is False
+    assert load_config(orb)["track_linking"]["ratio"] == 0.7
     assert accuracy_config("kitti_07", "defeat") is None and accuracy_config("synthetic_day", "sift") is None
