@@ -337,8 +337,7 @@ class Tracker:
         # matches with depth; when there are not that many such matches it cannot win: skip it
         ess = None
         if pnp is None or c.prefer_essential_ratio * n_p < int(np.isfinite(z).sum()):
-            ess = self._plausible(pose_essential(kp_r, kp_c, self.K, z, c.essential_max_error, self.hw, c.min_inliers,
-                                                 c.seed, max_trials=c.ransac_max_trials), T_gate, "essential")
+            ess = self._plausible(self._essential(kp_r, kp_c, z, c.min_inliers), T_gate, "essential")
         # compare on the matches PnP could use (those with depth): the essential matrix also
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
@@ -362,6 +361,13 @@ class Tracker:
         return {"T": T, "inliers": inl, "n_inliers": int(inl.sum()), "matches": m, "method": method,
                 "rmse": rmse, "depth": float(np.median(zi)) if len(zi) else 1.0,
                 "parallax": median_parallax(kp_r[inl], kp_c[inl])}
+
+    def _essential(self, kp_r: np.ndarray, kp_c: np.ndarray, depth_ref: Optional[np.ndarray], min_inliers: int
+                   ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """``pose_essential`` with this tracker's camera, threshold, seed and RANSAC budget."""
+        c = self.cfg
+        return pose_essential(kp_r, kp_c, self.K, depth_ref, c.essential_max_error, self.hw, min_inliers, c.seed,
+                              max_trials=c.ransac_max_trials)
 
     def _plausible(self, est: Optional[tuple], T_prior: Optional[np.ndarray], what: str) -> Optional[tuple]:
         """``est`` = (T_cur_ref, inliers, ...) unless its rotation is ``max_rotation_change_deg`` from the prior's.
@@ -388,8 +394,7 @@ class Tracker:
         step = float(np.linalg.norm(T_prior[:3, 3])) if T_prior is not None else 0.0
         if not step > 0:
             return None
-        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, 2 * c.min_inliers, c.seed,
-                             max_trials=c.ransac_max_trials)
+        ess = self._essential(kp_r, kp_c, None, 2 * c.min_inliers)
         if ess is None:
             return None
         T, inl = ess
@@ -411,8 +416,7 @@ class Tracker:
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         if median_parallax(kp_r, kp_c) < c.init_min_parallax_px:
             return None
-        ess = pose_essential(kp_r, kp_c, self.K, None, c.essential_max_error, self.hw, c.init_min_points, c.seed,
-                             max_trials=c.ransac_max_trials)
+        ess = self._essential(kp_r, kp_c, None, c.init_min_points)
         if ess is None:
             return None
         T, inl = ess
