@@ -61,6 +61,7 @@ class RunResult:
     merge_scale: Optional[float] = None  # live -> reference unit of the session merge (None: not merged)
     frame_seconds: list[float] = field(default_factory=list)  # wall time per frame (chunked network time shared)
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
+    final_adjustment: dict = field(default_factory=dict)  # statistics of track linking and the global adjustment
 
 
 def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
@@ -198,7 +199,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     s = 1.0 if merge_scale is None else merge_scale
     frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
     graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
-    live_after = _global_adjust(tracker, bk, cfg, K, after)
+    live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0
     return RunResult(
@@ -208,17 +209,22 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=len(bk.cross),
         n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw, K=K, relocalised=relocalised,
         merge_scale=merge_scale, frame_seconds=frame_seconds,
-        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe])
+        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats)
 
 
-def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict) -> dict[int, np.ndarray]:
-    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``;
-    returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails)."""
+def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict
+                   ) -> tuple[dict[int, np.ndarray], dict]:
+    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``.
+
+    Returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails) and the
+    statistics ``{"track_linking": ..., "global_ba": ...}`` (None where a stage did not run).
+    """
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])
+    st = None
     if link.enabled and cfg["global_ba"]["enabled"] and len(live) <= cfg["global_ba"]["max_keyframes"]:
         st = link_tracks(live, K, tracker.hw, link)
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
@@ -232,7 +238,7 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     if stats is not None:
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
                  len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
-    return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}
+    return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": st, "global_ba": stats}
 
 
 def _merge_reference(tracker: Tracker, bk: RunGraph, cfg: dict, after: dict) -> tuple[dict, Optional[float]]:

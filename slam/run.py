@@ -79,7 +79,7 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
         "reinitialisations": res.n_reinit, "skipped_frames": res.skipped, "relocalised": res.relocalised,
         "merge_scale": res.merge_scale,
         "pose_methods": {m: res.methods.count(m) for m in sorted(set(res.methods))},
-        "keyframe_reasons": _reason_counts(res.keyframe_reasons),
+        "keyframe_reasons": _reason_counts(res.keyframe_reasons), "final_adjustment": res.final_adjustment,
         "working_size": list(res.working_size), "frame_seconds": [round(t, 5) for t in res.frame_seconds],
         "checkpoint": checkpoint, "reference": reference,
         "scale": _scale_note(frontend, res), "version": __version__, "config": cfg,

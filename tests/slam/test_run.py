@@ -156,4 +156,7 @@ def test_sift_with_track_linking(tmp_path, caplog):
     assert len(linked) == 1 and " 0 matches" not in linked[0], linked
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["config"]["track_linking"]["enabled"] is True
+    linking, adjusted = m["final_adjustment"]["track_linking"], m["final_adjustment"]["global_ba"]
+    assert linking["matches"] > 0 and linking["pairs"] > 0 and linking["mean_length"] >= 2.0
+    assert adjusted["rmse_after"] < adjusted["rmse_before"]
     assert np.isfinite(m["ate_sim3"]) and m["ate_sim3"] < 0.5
