@@ -47,8 +47,8 @@ def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], c
 
     Only keypoints of a with depth take part: each is searched within ``radius`` of where the poses
     put it in b, must land within ``max_reproj_px`` of that prediction and within ``max_epipolar_px``
-    of its epipolar line. (Depth-less keypoints searched over all of b were not tried: the
-    unguided search is where wrong matches come from.)
+    of its epipolar line. (Depth-less keypoints matched along their epipolar lines and triangulated
+    were tried: even with only multi-view-consistent tracks kept, KITTI 07 got worse, 0.12 -> 0.18-0.20 m.)
     """
     T_b_a = inv_pose(np.asarray(b.T_world_cam, np.float64)) @ np.asarray(a.T_world_cam, np.float64)
     kp_a = a.feats.keypoints.astype(np.float64)
