@@ -1,6 +1,6 @@
 # Denser keyframes for real driving (KITTI): better accuracy, about half the speed of default.yaml.
 # KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2): ORB 0.236 / 0.305 / 0.286 m (without track_linking
-# 0.244 / 0.323 / 0.294 m); SIFT 0.40-0.44 m (use kitti_sift.yaml: 0.12-0.17 m).
+# 0.244 / 0.323 / 0.294 m). For SIFT use kitti_sift.yaml (0.122 / 0.151 / 0.166 m).
 # python -m slam.run --sequence kitti_07 --data-root ../shared/data --frontend orb --config configs/slam/kitti.yaml
 keyframe:
   min_inliers: 60
