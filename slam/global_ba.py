@@ -33,6 +33,7 @@ class GlobalBAConfig:
     held: int = 2            # first live keyframes held at their pose-graph poses (>= 2: monocular scale)
     min_shared: int = 20     # keyframe pairs observing this many common tracks drop their pose-graph edge
     max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
+    after_merge: bool = False  # also after a session merge (see slam.pipeline._global_adjust for why not)
 
 
 def shared_tracks(keyframes: list[Keyframe]) -> dict[tuple[int, int], int]:

@@ -199,7 +199,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     s = 1.0 if merge_scale is None else merge_scale
     frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
     graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
-    live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after)
+    live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
     poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0
     return RunResult(
@@ -212,16 +212,26 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats)
 
 
-def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict
+def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False
                    ) -> tuple[dict[int, np.ndarray], dict]:
     """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``.
 
-    Returns the live keyframe poses (the pose-graph ones if the adjustment is off or fails) and the
-    statistics ``{"track_linking": ..., "global_ba": ...}`` (None where a stage did not run).
+    Returns the live keyframe poses (the pose-graph ones if the adjustment is off, fails, or follows a
+    session merge without ``global_ba.after_merge``) and the statistics ``{"track_linking": ...,
+    "global_ba": ...}`` (None where a stage did not run).
+
+    Why not after a merge: the merge bends the live run onto its closures with loosened tracking
+    edges, so its depths no longer fit its poses (reprojection RMSE 19-21 px before the adjustment,
+    7-9 px without a merge), and the adjustment undoes the bend. Synthetic night on the day run,
+    defeat, seeds 0 / 1 / 2: ATE 4.63 / 9.38 / 3.59 m after the merge, 5.91 / 9.38 / 4.97 m after the
+    adjustment (seed 1: LM took no step).
     """
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
+    if merged and not cfg["global_ba"]["after_merge"]:
+        log.info("global bundle adjustment skipped after the session merge (global_ba.after_merge)")
+        return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": None, "global_ba": None}
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])
     st = None

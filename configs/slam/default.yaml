@@ -88,6 +88,8 @@ global_ba:                   # at the end: all live keyframes and tracks, with t
   held: 2                    # first live keyframes held at their pose-graph poses (gauge and monocular scale)
   min_shared: 20             # keyframe pairs with this many common tracks drop their pose-graph edge
   max_keyframes: 400         # longer runs keep the pose-graph result
+  after_merge: false         # --reference: keep the merged pose-graph result (the adjustment undid the merge's bend:
+                             #   synthetic night, seeds 0 / 1 / 2, ATE 4.63 / 9.38 / 3.59 m -> 5.91 / 9.38 / 4.97 m)
 
 backend:
   robust: cauchy
