@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_runner import Runner, StepError, ensure_synthetic, parse_json_stdout
+from .bench_runner import REPO, Runner, StepError, ensure_synthetic, parse_json_stdout
 
 FRONTENDS = ("defeat", "orb", "sift", "posenet")
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
@@ -19,7 +19,7 @@ FRAME_TIME_KEYS = ("frame_seconds", "frame_times", "per_frame_seconds")
 # the SLAM config each (sequence, front end) runs with in the accuracy section: the ones the README's
 # KITTI numbers come from; everything else runs on configs/slam/default.yaml
 SLAM_CONFIGS = {("kitti_07", "sift"): "kitti_sift.yaml", ("kitti_07", "orb"): "kitti.yaml"}
-SLAM_CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "slam"
+SLAM_CONFIG_DIR = REPO / "configs" / "slam"
 FRAME_TIME_FILES = ("frame_times.txt", "frame_seconds.txt", "timings.txt")
 
 

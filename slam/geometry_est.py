@@ -68,6 +68,13 @@ def inv_pose(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def scaled_pose(T: np.ndarray, s: float) -> np.ndarray:
+    """(4, 4) float64 copy of ``T`` with its translation times ``s`` (a relative pose in a unit 1/s as long)."""
+    out = np.array(T, np.float64)
+    out[:3, 3] *= s
+    return out
+
+
 def nearest_rotation(R: np.ndarray) -> np.ndarray:
     """The rotation matrix nearest to (3, 3) ``R`` in the Frobenius norm (SVD, determinant kept +1)."""
     U, _, Vt = np.linalg.svd(R)

@@ -35,6 +35,11 @@ class GlobalBAConfig:
     max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
     after_merge: bool = False  # also after a session merge (see slam.pipeline._global_adjust for why not)
 
+    def applies(self, n_keyframes: int) -> bool:
+        """Whether a run of ``n_keyframes`` live keyframes gets the adjustment (more than the held ones,
+        at most ``max_keyframes``)."""
+        return self.enabled and self.held < n_keyframes <= self.max_keyframes
+
 
 def shared_tracks(keyframes: list[Keyframe]) -> dict[tuple[int, int], int]:
     """Number of landmark tracks each pair of keyframes (by id, smaller first) observes in common."""
@@ -60,7 +65,7 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
         anchors: poses of keyframes that are held and observe nothing here (reference session).
         cfg, ba: this stage's config and the bundle-adjustment one (kernel, sigma, outlier gate).
     """
-    if not cfg.enabled or len(keyframes) <= cfg.held or len(keyframes) > cfg.max_keyframes:
+    if not cfg.applies(len(keyframes)):
         return None
     tracks = gather_tracks(keyframes, K, ba.max_depth)
     if tracks is None:

@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 
 from .backend import PoseGraph
-from .geometry_est import nearest_rotation
+from .geometry_est import nearest_rotation, scaled_pose
 
 
 @dataclass
@@ -92,13 +92,6 @@ def robust_similarity(live: list[np.ndarray], implied: list[np.ndarray], min_spr
             sim = fit_similarity([N for N, k in zip(live, keep) if k], [D for D, k in zip(implied, keep) if k],
                                  min_spread)
     return sim, keep
-
-
-def scaled_pose(T: np.ndarray, s: float) -> np.ndarray:
-    """(4, 4) float64 copy of ``T`` with its translation times ``s`` (a relative pose in a unit 1/s as long)."""
-    out = np.array(T, np.float64)
-    out[:3, 3] *= s
-    return out
 
 
 def scaled_edge(T_i_j: np.ndarray, sigmas: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:

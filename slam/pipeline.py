@@ -24,10 +24,10 @@ from defeat.data.sequence import Sequence, scale_intrinsics
 
 from . import backend as be
 from .classical import FeatureSource
+from .geometry_est import scaled_pose
 from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
-from .merge import scaled_pose
 from .run_graph import RunGraph
 from .track_linking import TrackLinkingConfig, link_tracks
 from .tracker import Tracker, TrackerConfig
@@ -229,19 +229,19 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
-    if merged and not cfg["global_ba"]["after_merge"]:
+    gba = GlobalBAConfig(**cfg["global_ba"])
+    if merged and not gba.after_merge:
         log.info("global bundle adjustment skipped after the session merge (global_ba.after_merge)")
         return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": None, "global_ba": None}
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])
     st = None
-    if link.enabled and cfg["global_ba"]["enabled"] and len(live) <= cfg["global_ba"]["max_keyframes"]:
+    if link.enabled and gba.applies(len(live)):
         st = link_tracks(live, K, tracker.hw, link)
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
                  st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
     try:
-        stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, GlobalBAConfig(**cfg["global_ba"]),
-                           LocalBAConfig(**cfg["local_ba"]))
+        stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, gba, LocalBAConfig(**cfg["local_ba"]))
     except RuntimeError as e:  # gtsam failed inside the solve, before anything was written back
         log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
         stats = None

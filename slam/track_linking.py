@@ -116,8 +116,6 @@ def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], c
     unjoined), ``mean_length`` (observations per track after) and ``next_id`` (first free id).
     """
     n = len(keyframes)
-    if n < 2:
-        return {"pairs": 0, "matches": 0, "conflicts": 0, "mean_length": 0.0, "next_id": int(next_id or 0)}
     landmarks = [ensure_landmarks(kf) for kf in keyframes]
     if next_id is None:
         next_id = 1 + max((int(lm.max()) for lm in landmarks if len(lm)), default=-1)
@@ -129,7 +127,7 @@ def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], c
     new, next_id, conflicts = join_tracks(landmarks, matches, next_id)
     for kf, lm in zip(keyframes, new):
         kf.landmarks = lm
-    ids = np.concatenate(new) if new else np.zeros(0, np.int64)
+    ids = np.concatenate(new + [np.zeros(0, np.int64)])
     _, length = np.unique(ids[ids >= 0], return_counts=True)
     return {"pairs": len(matches), "matches": int(sum(len(p) for _, _, p in matches)), "conflicts": conflicts,
             "mean_length": float(length.mean()) if len(length) else 0.0, "next_id": int(next_id)}

@@ -25,7 +25,8 @@ from typing import Optional, Union
 import numpy as np
 
 from .geometry_est import (RANSAC_MAX_TRIALS, backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential,
-                           pose_pnp, project, reprojection_errors, rotation_angle_deg, transform, triangulate)
+                           pose_pnp, project, reprojection_errors, rotation_angle_deg, scaled_pose, transform,
+                           triangulate)
 from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
 from .local_ba import LocalBAConfig, associate, refine_window
 from .matching import match
@@ -398,9 +399,7 @@ class Tracker:
         if ess is None:
             return None
         T, inl = ess
-        T = T.copy()
-        T[:3, 3] *= step
-        return T, inl
+        return scaled_pose(T, step), inl
 
     # ------------------------------------------------------------------ monocular initialisation
     def _try_init(self, feats: FrameFeatures) -> Optional[dict]:
@@ -420,8 +419,7 @@ class Tracker:
         if ess is None:
             return None
         T, inl = ess
-        T = T.copy()
-        T[:3, 3] *= self._init_scale
+        T = scaled_pose(T, self._init_scale)
         # depths in the reference camera: triangulate with the roles swapped
         z_ref = self._triangulated_depth(inv_pose(T), kp_c[inl], kp_r[inl])
         good = np.isfinite(z_ref)
