@@ -2,8 +2,8 @@
 
 With a reference run, cross-session closures are verified while the run goes (retrieved by
 appearance, then also along the reference's sequence from the last match) but only used at the
-end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge), before the
-final bundle adjustment.
+end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge). A merged run
+keeps that result; only runs that were not merged get the final bundle adjustment (see _global_adjust).
 
 The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run)
 so tests and benchmarks can call :func:`run_sequence` directly.
