@@ -34,6 +34,8 @@ class GlobalBAConfig:
     min_shared: int = 20     # keyframe pairs observing this many common tracks drop their pose-graph edge
     max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
     after_merge: bool = False  # also after a session merge (see slam.pipeline._global_adjust for why not)
+    refine_focal: bool = False  # also estimate the focal length (self-calibration); the keyframes get the new K
+    focal_passes: int = 1       # with refine_focal: whole runs, each from the last one's focal (slam.pipeline.run_self_calibrated)
 
     def applies(self, n_keyframes: int) -> bool:
         """Whether a run of ``n_keyframes`` live keyframes gets the adjustment (more than the held ones,
@@ -85,9 +87,14 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
                and (kind in ("loop", "cross_session") or shared.get((min(i, j), max(i, j)), 0) < cfg.min_shared)]
     before = observation_errors(poses0, K, cam, pidx, uv, pts)
     run = replace(ba, iterations=cfg.iterations)
-    poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between)
+    poses, pts_ba, err, K_ba = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between,
+                                             refine_focal=cfg.refine_focal)
     n = len(keyframes)
     write_back(keyframes, held[:n], poses[:n], cam, kp, pidx, pts_ba, err, ba)
     stats = summarise(before, err, len(pts), ba)
     stats["edges"] = len(between)
+    if cfg.refine_focal:
+        for kf in keyframes:
+            kf.K = K_ba.copy()
+        stats["focal_before"], stats["focal_after"] = float(K[0, 0]), float(K_ba[0, 0])
     return stats

@@ -12,7 +12,7 @@ depth of the first window keyframe that sees them, so they always agree with the
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence, Union
+from typing import NamedTuple, Optional, Sequence, Union
 
 import gtsam
 import numpy as np
@@ -69,9 +69,18 @@ def associate(a: Keyframe, b: Keyframe, pairs: np.ndarray, next_id: int) -> int:
 LAMBDA_UPPER_BOUND = 1e12  # Levenberg-Marquardt damping ceiling (gtsam's default is 1e5), see bundle_adjust
 
 
+class BAResult(NamedTuple):
+    """Output of :func:`bundle_adjust`."""
+
+    poses: list[np.ndarray]   # C adjusted poses T_world_cam (4, 4)
+    points: np.ndarray        # (P, 3) adjusted world points
+    errors: np.ndarray        # (N,) reprojection error in px afterwards; inf where behind the camera
+    K: np.ndarray             # (3, 3) intrinsics the errors were computed with (refined focal length if asked)
+
+
 def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                   points: np.ndarray, n_fixed: Union[int, np.ndarray], cfg: LocalBAConfig,
-                  between: Sequence[tuple] = ()) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+                  between: Sequence[tuple] = (), refine_focal: bool = False) -> BAResult:
     """Levenberg-Marquardt over camera poses and points with Huber-robust reprojection factors.
 
     Args:
@@ -84,14 +93,16 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
             window), or a (C,) bool mask of the held poses (at least one).
         between: extra relative-pose factors ``(i, j, T_i_j (4, 4), gtsam noise model)`` between
             cameras i and j, ``T_i_j = inv(T_world_i) @ T_world_j`` (pose-graph edges).
-
-    Returns:
-        (adjusted poses, (P, 3) adjusted points, (N,) reprojection error in px after adjustment;
-        inf where the point ends up behind the camera).
+        refine_focal: also estimate one focal length shared by all cameras (square pixels, principal
+            point and skew kept); only well posed with rotation about the vertical axis, as in a
+            drive with turns, so the sliding window never asks for it.
     """
     held = np.arange(len(poses)) < n_fixed if np.ndim(n_fixed) == 0 else np.asarray(n_fixed, bool)
     if held.shape != (len(poses),) or not held.any():
         raise ValueError(f"bundle_adjust: n_fixed must hold at least one of the {len(poses)} poses (the gauge), got {n_fixed}")
+    if refine_focal and not (np.isclose(K[0, 0], K[1, 1], rtol=1e-9) and K[0, 1] == 0):
+        raise ValueError(f"bundle_adjust: refine_focal needs square pixels without skew, got fx={K[0, 0]}, "
+                         f"fy={K[1, 1]}, skew={K[0, 1]}")
     cal = gtsam.Cal3_S2(float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(K[0, 2]), float(K[1, 2]))
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px / cfg.sigma_px),
                                            gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px))
@@ -104,8 +115,14 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
             graph.add(gtsam.NonlinearEqualityPose3(X(i), gtsam.Pose3(np.asarray(T, np.float64))))
     for j, p in enumerate(np.asarray(points, np.float64)):
         values.insert(L(j), p)
+    F = gtsam.symbol("f", 0)
+    if refine_focal:  # the focal length as a variable: Cal3f keeps the principal point fixed
+        values.insert(F, gtsam.Cal3f(float(K[0, 0]), float(K[0, 2]), float(K[1, 2])))
     for c, j, m in zip(cam.tolist(), pt.tolist(), np.asarray(uv, np.float64)):
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal))
+        if refine_focal:
+            graph.add(gtsam.GeneralSFMFactor2Cal3f(m, noise, X(c), L(j), F))
+        else:
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal))
     for i, j, T_ij, model in between:
         graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(np.asarray(T_ij, np.float64)), model))
     params = gtsam.LevenbergMarquardtParams()
@@ -118,7 +135,10 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
     result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
     out_poses = [result.atPose3(X(i)).matrix() for i in range(len(poses))]
     out_pts = np.array([result.atPoint3(L(j)) for j in range(len(points))], np.float64).reshape(-1, 3)
-    return out_poses, out_pts, observation_errors(out_poses, K, cam, pt, uv, out_pts)
+    K_out = np.array(K, np.float64)
+    if refine_focal:
+        K_out[0, 0] = K_out[1, 1] = result.atCal3f(F).f()
+    return BAResult(out_poses, out_pts, observation_errors(out_poses, K_out, cam, pt, uv, out_pts), K_out)
 
 
 def observation_errors(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
@@ -198,7 +218,7 @@ def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> 
         return None
     poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in window]
     before = observation_errors(poses0, K, cam, pidx, uv, pts)
-    poses, pts_ba, err = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
+    poses, pts_ba, err, _ = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
     held = np.arange(len(window)) < n_fixed
     write_back(window, held, poses, cam, kp, pidx, pts_ba, err, cfg)
     return summarise(before, err, len(pts), cfg)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import cv2
@@ -98,6 +98,43 @@ def _load_chunk(seq: Sequence, idx: list[int], hw: tuple[int, int]) -> list[tupl
         except (DatasetError, OSError, cv2.error) as e:
             out.append((i, None, f"frame {i} ({seq.image_paths[i]}) skipped: {e}"))
     return out
+
+
+def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None,
+                        reference: Optional[tuple[list[Keyframe], dict]] = None, max_frames: Optional[int] = None,
+                        progress: bool = True, session: Optional[str] = None) -> RunResult:
+    """:func:`run_sequence`, repeated ``global_ba.focal_passes`` times when ``global_ba.refine_focal`` is on:
+    each pass tracks with the focal length the previous pass's final adjustment estimated.
+
+    Why: the final adjustment can correct the focal length, but the tracking, the triangulated
+    depths and the local adjustments of that run were made with the old one. KITTI 07 (SIFT,
+    kitti_sift.yaml, seeds 0-4): mean ATE 0.108 m from one pass, 0.096 m from two (better on every
+    seed), 0.100 m from three (seeds 0-1; the focal length keeps falling, 707 -> 699 -> 696 -> 695 px).
+    ``final_adjustment["focal_passes"]`` lists the focal length (px, working size) each pass started from
+    and the one it ended with; ``seconds`` and ``fps`` count all passes.
+    """
+    gba = cfg["global_ba"]
+    passes = max(1, int(gba["focal_passes"])) if gba["refine_focal"] else 1
+    focal, seconds = [], 0.0
+    for p in range(passes):
+        res = run_sequence(seq, cfg, source, predictor, reference, max_frames, progress, session)
+        seconds += res.seconds
+        st = (res.final_adjustment or {}).get("global_ba") or {}
+        if "focal_after" not in st:  # the adjustment did not run: nothing to start the next pass from
+            break
+        focal.append([st["focal_before"], st["focal_after"]])
+        if p + 1 < passes:
+            s = st["focal_after"] / st["focal_before"]
+            K = seq.K.copy()
+            K[0, 0] *= s
+            K[1, 1] *= s
+            seq = replace(seq, K=K)
+            log.info("self-calibration pass %d of %d: focal length %.2f -> %.2f px (working size), tracking again",
+                     p + 1, passes, st["focal_before"], st["focal_after"])
+    if focal:
+        res.final_adjustment["focal_passes"] = focal
+    res.seconds, res.fps = seconds, len(res.poses) / max(seconds, 1e-9)
+    return res
 
 
 def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None,
@@ -207,7 +244,9 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=live_after,
         methods=[r.method for r in tracker.results], lost=np.array([r.lost for r in tracker.results]),
         skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=len(bk.cross),
-        n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw, K=K, relocalised=relocalised,
+        n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw,
+        K=np.asarray(min(tracker.keyframes.values(), key=lambda k: k.kf_id).K),  # global_ba.refine_focal may refine it
+        relocalised=relocalised,
         merge_scale=merge_scale, frame_seconds=frame_seconds,
         keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats)
 
@@ -248,6 +287,8 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     if stats is not None:
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
                  len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
+        if "focal_after" in stats:
+            log.info("global bundle adjustment: focal length %.2f -> %.2f px", stats["focal_before"], stats["focal_after"])
     return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": st, "global_ba": stats}
 
 

@@ -185,7 +185,7 @@ def _main(args) -> int:
     from . import session as ses
     from .config import load_config
     from .frontend import build_source, default_checkpoint, load_predictor
-    from .pipeline import REFERENCE_ID_OFFSET, run_sequence
+    from .pipeline import REFERENCE_ID_OFFSET, run_self_calibrated
 
     cfg = load_config(args.config, args.overrides)
     frontend = args.frontend or cfg["frontend"]["kind"]
@@ -212,7 +212,7 @@ def _main(args) -> int:
         kfs, poses, _meta = ses.load_run(Path(args.reference), expect=expect, id_offset=REFERENCE_ID_OFFSET)
         reference = (kfs, poses)
     out = Path(args.out) if args.out else Path("runs") / "slam" / Path(str(seq.name)).name
-    res = run_sequence(seq, cfg, source, predictor, reference, args.max_frames, progress=not args.quiet)
+    res = run_self_calibrated(seq, cfg, source, predictor, reference, args.max_frames, progress=not args.quiet)
     metrics = write_outputs(out, seq, res, cfg, frontend, checkpoint if predictor is not None else None,
                             args.reference, args.map, checkpoint_sha256=digest)
     line = (f"{seq.name} [{frontend}]: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "

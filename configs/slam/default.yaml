@@ -90,6 +90,8 @@ global_ba:                   # at the end: all live keyframes and tracks, with t
   max_keyframes: 400         # longer runs keep the pose-graph result
   after_merge: false         # --reference: keep the merged pose-graph result (the adjustment undid the merge's bend:
                              #   synthetic night, seeds 0 / 1 / 2, ATE 4.63 / 9.38 / 3.59 m -> 5.91 / 9.38 / 4.97 m)
+  refine_focal: false        # also estimate the focal length (self-calibration; on in kitti.yaml and kitti_sift.yaml)
+  focal_passes: 1            # with refine_focal: track the sequence again with the refined focal length, this many runs in all
 
 backend:
   robust: cauchy

@@ -2,8 +2,12 @@
 # (topped up to 150 by the best-conditioned weaker ones). SIFT's sub-pixel keypoints keep enough such matches
 # on the slow turns; ORB's do not, and it is better off with kitti.yaml.
 # Before the final bundle adjustment, keyframes up to 12 apart are matched and their landmark tracks joined.
-# KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2): SIFT 0.122 / 0.151 / 0.166 m (without track_linking
-# 0.204 / 0.213 / 0.249 m; kitti.yaml: 0.404 / 0.409 / 0.439 m).
+# The final adjustment also estimates the focal length, and the sequence is then tracked a second time with it.
+# KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2 / 3 / 4):
+#   this file                                 0.094 / 0.096 / 0.101 / 0.092 / 0.097 m (mean 0.096; f 707.1 -> 696-698 px)
+#   one pass (global_ba.focal_passes=1)       0.099 / 0.104 / 0.113 / 0.104 / 0.122 m (mean 0.108)
+#   no focal refinement                       0.122 / 0.151 / 0.166 / 0.152 / 0.156 m (mean 0.149)
+#   without track_linking either (seeds 0-2)  0.204 / 0.213 / 0.249 m; kitti.yaml: 0.404 / 0.409 / 0.439 m
 # python -m slam.run --sequence kitti_07 --data-root ../shared/data --frontend sift --config configs/slam/kitti_sift.yaml
 keyframe:
   min_inliers: 60
@@ -16,3 +20,6 @@ tracker:
   min_depth_points: 150
 track_linking:
   enabled: true
+global_ba:
+  refine_focal: true
+  focal_passes: 2

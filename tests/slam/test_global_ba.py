@@ -114,3 +114,40 @@ def test_adjust_all_holds_reference_anchors_and_skips_small_or_disabled_runs():
     assert adjust_all(kfs[:2], K, [], {}, GlobalBAConfig(), LocalBAConfig()) is None
     assert adjust_all(kfs, K, [], {}, GlobalBAConfig(enabled=False), LocalBAConfig()) is None
     assert adjust_all(kfs, K, [], {}, GlobalBAConfig(max_keyframes=5), LocalBAConfig()) is None
+
+
+def test_adjust_all_refines_a_wrong_focal_length():
+    """Observations made with f = 300 px, the adjustment given 309 px (3 % off): with ``refine_focal``
+    it finds the focal length and the poses. Without it the poses bend to fit the wrong focal length,
+    and almost as well (reprojection RMSE 0.257 against 0.248 px): the error shows in the poses only."""
+    poses, X = _chain(n=10)
+    K_wrong = K.copy()
+    K_wrong[0, 0] = K_wrong[1, 1] = 1.03 * K[0, 0]
+    runs = {}
+    for refine in (False, True):
+        kfs = _drifted_keyframes(poses, X, drift=1.0, noise_px=0.2)
+        for kf in kfs:
+            kf.K = K_wrong.copy()
+        stats = adjust_all(kfs, K_wrong, [], {}, GlobalBAConfig(iterations=30, refine_focal=refine), LocalBAConfig())
+        runs[refine] = (kfs, stats)
+    kfs, stats = runs[True]
+    assert stats["focal_before"] == K_wrong[0, 0]
+    assert abs(stats["focal_after"] / K[0, 0] - 1) < 2e-3
+    for kf in kfs:  # the keyframes carry the refined intrinsics: principal point and aspect kept
+        np.testing.assert_allclose(kf.K, [[stats["focal_after"], 0, K[0, 2]], [0, stats["focal_after"], K[1, 2]], [0, 0, 1]])
+    assert stats["rmse_after"] < 0.35  # the 0.2 px noise
+    pos = max(_pose_err(kf.T_world_cam, T)[1] for kf, T in zip(kfs, poses))
+    assert pos < 0.08  # as with the true focal length (test above)
+    kfs_fixed, stats_fixed = runs[False]
+    assert "focal_after" not in stats_fixed and stats_fixed["rmse_after"] > stats["rmse_after"]
+    assert max(_pose_err(kf.T_world_cam, T)[1] for kf, T in zip(kfs_fixed, poses)) > 1.5 * pos
+    assert all(np.array_equal(kf.K, K_wrong) for kf in kfs_fixed)
+
+
+def test_refine_focal_needs_square_pixels():
+    poses, X = _chain(n=4)
+    kfs = _drifted_keyframes(poses, X, drift=1.0)
+    K_rect = K.copy()
+    K_rect[1, 1] *= 1.01
+    with pytest.raises(ValueError, match="square pixels"):
+        adjust_all(kfs, K_rect, [], {}, GlobalBAConfig(refine_focal=True), LocalBAConfig())

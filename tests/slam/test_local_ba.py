@@ -77,7 +77,7 @@ def test_bundle_adjust_recovers_poses_and_points():
     rng = np.random.default_rng(3)
     X0 = X * (1 + rng.normal(0, 0.05, (len(X), 1)))  # 5 % depth noise
     cfg = LocalBAConfig(iterations=30)
-    out, Xo, err = bundle_adjust(init, K, cam, pt, uv, X0, 2, cfg)
+    out, Xo, err, _ = bundle_adjust(init, K, cam, pt, uv, X0, 2, cfg)
     for c in (0, 1):  # held exactly
         np.testing.assert_allclose(out[c], poses[c], atol=1e-12)
     for c in range(2, len(poses)):
@@ -98,7 +98,7 @@ def test_bundle_adjust_survives_outliers():
     uv = uv.copy()
     uv[bad] += rng.uniform(15, 40, (bad.sum(), 2)) * rng.choice([-1, 1], (bad.sum(), 2))
     init = poses[:2] + [_perturb(T, 0.5, 0.1, s) for s, T in enumerate(poses[2:])]
-    out, _, err = bundle_adjust(init, K, cam, pt, uv, X, 2, LocalBAConfig(iterations=30))
+    out, _, err, _ = bundle_adjust(init, K, cam, pt, uv, X, 2, LocalBAConfig(iterations=30))
     for c in range(2, len(poses)):
         a, t = _pose_err(out[c], poses[c])
         assert a < 0.2 and t < 0.05, (c, a, t)
@@ -182,6 +182,6 @@ def test_bundle_adjust_steps_in_a_small_unit_of_length():
         T[:3, 3] *= unit
     init = P[:2] + [_perturb(T, 15.0, 3.0 * unit, s) for s, T in enumerate(P[2:])]
     X0 = X * unit * np.clip(1 + rng.normal(0, 0.3, (len(X), 1)), 0.2, None)
-    out, _, err = bundle_adjust(init, K, cam, pt, uv, X0, 2, LocalBAConfig(iterations=50))
+    out, _, err, _ = bundle_adjust(init, K, cam, pt, uv, X0, 2, LocalBAConfig(iterations=50))
     assert np.median(err) < 0.5  # the 0.3 px noise
     assert max(_pose_err(o, t)[1] for o, t in zip(out, P)) < 0.05 * unit

@@ -147,7 +147,8 @@ def test_keyframe_reason_counts():
 
 
 def test_sift_with_track_linking(tmp_path, caplog):
-    """configs/slam/kitti_sift.yaml end to end: the final adjustment runs on the linked tracks."""
+    """configs/slam/kitti_sift.yaml end to end: the final adjustment runs on the linked tracks and refines the
+    focal length, and the second pass tracks with the focal length the first one found."""
     _need_data()
     cfg = Path(__file__).resolve().parents[2] / "configs" / "slam" / "kitti_sift.yaml"
     with caplog.at_level("INFO", logger="slam.pipeline"):
@@ -155,10 +156,17 @@ def test_sift_with_track_linking(tmp_path, caplog):
                    "--frontend", "sift", "--config", str(cfg), "--quiet", "--set", "frontend.max_width=613"])
     assert rc == 0
     linked = [r.getMessage() for r in caplog.records if r.getMessage().startswith("track linking:")]
-    assert len(linked) == 1 and " 0 matches" not in linked[0], linked
+    assert len(linked) == 2 and not any(" 0 matches" in x for x in linked), linked  # once per pass
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["config"]["track_linking"]["enabled"] is True
     linking, adjusted = m["final_adjustment"]["track_linking"], m["final_adjustment"]["global_ba"]
     assert linking["matches"] > 0 and linking["pairs"] > 0 and linking["mean_length"] >= 2.0
     assert adjusted["rmse_after"] < adjusted["rmse_before"]
     assert np.isfinite(m["ate_sim3"]) and m["ate_sim3"] < 0.5
+    f0 = 707.0912 * 613 / 1226  # seq 07's P0 at half width
+    (a0, a1), (b0, b1) = m["final_adjustment"]["focal_passes"]
+    assert a0 == pytest.approx(f0, rel=1e-9) and b0 == pytest.approx(a1, rel=1e-9) and b1 == adjusted["focal_after"]
+    assert abs(b1 / f0 - 1) < 0.05
+    K = np.load(tmp_path / "session.npz")["K"]  # the saved keyframes carry the refined focal length
+    np.testing.assert_allclose(K[:, 0, 0], b1)
+    np.testing.assert_allclose(K[:, 1, 1], b1)
