@@ -94,8 +94,8 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
         between: extra relative-pose factors ``(i, j, T_i_j (4, 4), gtsam noise model)`` between
             cameras i and j, ``T_i_j = inv(T_world_i) @ T_world_j`` (pose-graph edges).
         refine_focal: also estimate one focal length shared by all cameras (square pixels, principal
-            point and skew kept); only well posed with rotation about the vertical axis, as in a
-            drive with turns, so the sliding window never asks for it.
+            point and skew kept). Only rotation makes it observable (a drive with turns), so the
+            sliding window never asks for it.
     """
     held = np.arange(len(poses)) < n_fixed if np.ndim(n_fixed) == 0 else np.asarray(n_fixed, bool)
     if held.shape != (len(poses),) or not held.any():
