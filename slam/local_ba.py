@@ -118,11 +118,11 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
     F = gtsam.symbol("f", 0)
     if refine_focal:  # the focal length as a variable: Cal3f keeps the principal point fixed
         values.insert(F, gtsam.Cal3f(float(K[0, 0]), float(K[0, 2]), float(K[1, 2])))
+        factor = lambda m, c, j: gtsam.GeneralSFMFactor2Cal3f(m, noise, X(c), L(j), F)  # noqa: E731
+    else:
+        factor = lambda m, c, j: gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal)  # noqa: E731
     for c, j, m in zip(cam.tolist(), pt.tolist(), np.asarray(uv, np.float64)):
-        if refine_focal:
-            graph.add(gtsam.GeneralSFMFactor2Cal3f(m, noise, X(c), L(j), F))
-        else:
-            graph.add(gtsam.GenericProjectionFactorCal3_S2(m, noise, X(c), L(j), cal))
+        graph.add(factor(m, c, j))
     for i, j, T_ij, model in between:
         graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(np.asarray(T_ij, np.float64)), model))
     params = gtsam.LevenbergMarquardtParams()

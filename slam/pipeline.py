@@ -119,7 +119,7 @@ def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predict
     for p in range(passes):
         res = run_sequence(seq, cfg, source, predictor, reference, max_frames, progress, session)
         seconds += res.seconds
-        st = (res.final_adjustment or {}).get("global_ba") or {}
+        st = res.final_adjustment.get("global_ba") or {}
         if "focal_after" not in st:  # the adjustment did not run: nothing to start the next pass from
             break
         focal.append([st["focal_before"], st["focal_after"]])
@@ -269,9 +269,9 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
     gba = GlobalBAConfig(**cfg["global_ba"])
-    if merged and not gba.after_merge:
+    if merged and not gba.after_merge:  # as if the stage were off: no linking, no adjustment
         log.info("global bundle adjustment skipped after the session merge (global_ba.after_merge)")
-        return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": None, "global_ba": None}
+        gba = replace(gba, enabled=False)
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])
     st = None
