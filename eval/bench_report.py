@@ -68,7 +68,8 @@ def accuracy_rows(s: dict) -> list[dict]:
         fes = [f for f in FRONTEND_ORDER if f in per] + [f for f in per if f not in FRONTEND_ORDER]
         for fe in fes:
             m = per[fe]
-            note = _err(m) or (f"{m.get('frames')} frames, {m.get('fps', 0) or 0:.2f} fps" if m.get("frames") else "")
+            fps = f", {m['fps']:.2f} fps" if m.get("fps") else ""
+            note = _err(m) or (f"{m.get('frames')} frames{fps}" if m.get("frames") else "")
             if m.get("config") and not _err(m):
                 note = f"{note}, {m['config']}" if note else m["config"]
             case = f"{name}, {fe}"

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .bench_runner import REPO, Runner, StepError, ensure_synthetic, parse_json_stdout
+from .reference_vo import ReferenceVOConfig, evaluate_reference
 
 FRONTENDS = ("defeat", "orb", "sift", "posenet")
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
@@ -210,7 +211,20 @@ def section_accuracy(ctx: BenchContext) -> dict:
                 extra=extra)))
             if "error" not in row[fe]:
                 row[fe]["config"] = config.name if config is not None else "default.yaml"
+        if name == "kitti_07":
+            row.update({f"reference_{f}": guarded(reference_run, ctx, f, max_frames)
+                        for f in ("sift", "orb") if f in ctx.frontends})
     return out
+
+
+def reference_run(ctx: BenchContext, features: str, max_frames: int | None) -> dict:
+    """The issue's yardstick on KITTI 07 (``eval.reference_vo``: frame-to-frame essential VO with the
+    ground-truth step lengths), to read next to the SLAM rows."""
+    odo = Path(ctx.data_root) / "kitti_odometry"
+    res = evaluate_reference(odo / "sequences" / "07", odo / "poses" / "07.txt", ReferenceVOConfig(features),
+                             max_frames)
+    return {"ate_sim3": res["ate_sim3_gt_step_lengths"], "frames": res["frames"],
+            "config": "eval.reference_vo, ground-truth step lengths"}
 
 
 def accuracy_config(sequence: str, frontend: str) -> Path | None:

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from ..errors import EvalInputError
 from .align import ALIGN_MODES
-from .evaluate import FORMATS, METRIC_KEYS, evaluate_files
+from .decompose import decompose
+from .evaluate import FORMATS, METRIC_KEYS, evaluate_files, load_pair
 from .plot import plot_trajectories
 
 
@@ -25,6 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-diff", type=float, default=0.01, help="max timestamp difference, seconds")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", default=None, help="write a PNG of the trajectories here")
+    p.add_argument("--decompose", action="store_true",
+                   help="also the ATE with the step lengths, rotations or translations taken from the ground truth "
+                        "(eval.trajectory.decompose: which part of the error dominates)")
     return p
 
 
@@ -39,12 +43,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         plot_trajectories(res.gt, res.est_aligned, args.plot, title=f"{Path(args.est).name} ({args.align})",
                           errors=res.ate)
+    out = {k: res.metrics[k] for k in METRIC_KEYS}
+    if args.decompose:
+        gt, est, ids = load_pair(args.gt, args.est, args.format, args.max_diff)
+        parts = decompose(gt if ids is None else gt[ids], est, args.align)
+        out.update({f"ate_rmse_{k}": v for k, v in parts.items() if k != "as_is"})
     if args.json:
-        print(json.dumps({k: res.metrics[k] for k in METRIC_KEYS}, indent=2))
+        print(json.dumps(out, indent=2))
     else:
-        for k in METRIC_KEYS:
-            v = res.metrics[k]
-            print(f"{k:26s} {'n/a' if v is None else (f'{v:.6g}' if isinstance(v, float) else v)}")
+        for k, v in out.items():
+            print(f"{k:37s} {'n/a' if v is None else (f'{v:.6g}' if isinstance(v, float) else v)}")
     return 0
 
 
