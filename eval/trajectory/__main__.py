@@ -9,7 +9,7 @@ from pathlib import Path
 from ..errors import EvalInputError
 from .align import ALIGN_MODES
 from .decompose import decompose
-from .evaluate import FORMATS, METRIC_KEYS, evaluate_files, load_pair
+from .evaluate import FORMATS, METRIC_KEYS, evaluate_files
 from .plot import plot_trajectories
 
 
@@ -45,8 +45,9 @@ def main(argv: list[str] | None = None) -> int:
                           errors=res.ate)
     out = {k: res.metrics[k] for k in METRIC_KEYS}
     if args.decompose:
-        gt, est, ids = load_pair(args.gt, args.est, args.format, args.max_diff)
-        parts = decompose(gt if ids is None else gt[ids], est, args.align)
+        # the matched pairs evaluate_files already read; each variant is aligned again, and the
+        # alignment changes neither the relative rotations nor the step directions it rebuilds from
+        parts = decompose(res.gt, res.est_aligned, args.align)
         out.update({f"ate_rmse_{k}": v for k, v in parts.items() if k != "as_is"})
     if args.json:
         print(json.dumps(out, indent=2))
