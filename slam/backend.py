@@ -341,14 +341,33 @@ class PoseGraph:
         return int(self._graph.size()) + len(self._closures)
 
 
+def segment_scales(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[int, np.ndarray]) -> dict[int, float]:
+    """Per keyframe id, the factor by which optimisation changed its distance to the next keyframe
+    (by id; the last keyframe takes its predecessor's). Keyframes that did not move apart before
+    (distance under 1e-9) take the median factor of the others, 1 if there are none."""
+    ids = sorted(k for k in kf_poses_after if k in kf_poses_before)
+    dist = lambda poses, a, b: float(np.linalg.norm(poses[b][:3, 3] - poses[a][:3, 3]))  # noqa: E731
+    ratios = {a: dist(kf_poses_after, a, b) / dist(kf_poses_before, a, b)
+              for a, b in zip(ids[:-1], ids[1:]) if dist(kf_poses_before, a, b) > 1e-9}
+    fallback = float(np.median(list(ratios.values()))) if ratios else 1.0
+    out = {k: ratios.get(k, fallback) for k in ids}
+    if len(ids) > 1 and ids[-2] in ratios:
+        out[ids[-1]] = ratios[ids[-2]]
+    return out
+
+
 def interpolate_non_keyframes(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[int, np.ndarray],
-                              frame_to_kf: list[tuple[int, np.ndarray]]) -> list[np.ndarray]:
+                              frame_to_kf: list[tuple[int, np.ndarray]],
+                              scales: Optional[dict[int, float]] = None) -> list[np.ndarray]:
     """Move every frame rigidly with its keyframe after optimisation.
 
     Args:
         kf_poses_before: keyframe ``T_world_kf`` before optimisation (used only to check the ids agree).
         kf_poses_after: keyframe ``T_world_kf`` after optimisation.
         frame_to_kf: per frame, ``(kf_id, T_kf_frame)`` (the frame's pose relative to its keyframe).
+        scales: per keyframe id, a factor for the translation of ``T_kf_frame`` (:func:`segment_scales`:
+            a frame keeps its place between its keyframe and the next when the optimisation changes
+            their distance), or None for none.
 
     Returns:
         per frame, ``T_world_frame = T_world_kf(after) @ T_kf_frame`` as (4, 4) float64.
@@ -361,5 +380,8 @@ def interpolate_non_keyframes(kf_poses_before: dict[int, np.ndarray], kf_poses_a
         if kf_poses_before and kf_id not in kf_poses_before:
             raise ValueError(f"interpolate_non_keyframes: frame {f} refers to keyframe {kf_id}, "
                              f"which had no pose before optimisation")
-        out.append(np.asarray(kf_poses_after[kf_id], np.float64) @ np.asarray(T_kf_frame, np.float64))
+        T = np.array(T_kf_frame, np.float64)
+        if scales is not None:
+            T[:3, 3] *= scales[kf_id]
+        out.append(np.asarray(kf_poses_after[kf_id], np.float64) @ T)
     return out

@@ -10,7 +10,7 @@ take up a gradual change of scale along the loop, which is what a Sim(3) graph w
 Pose-graph edges between keyframes that share enough tracks are left out: the reprojections of
 those tracks hold the same information, and counting it twice would pin the drifted scale.
 Keyframes with few shared tracks (tracking loss, PoseNet links) keep their edges, so every pose
-stays constrained. The first ``held`` live keyframes and every reference keyframe stay where the
+stays constrained. Closures and two-view rotation factors (slam.rotation_factors) are always kept. The first ``held`` live keyframes and every reference keyframe stay where the
 pose graph put them (gauge and scale).
 """
 from __future__ import annotations
@@ -84,7 +84,7 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
     shared = shared_tracks(keyframes)
     between = [(index[i], index[j], T, noise) for kind, i, j, T, noise in factors
                if i in index and j in index and not (held[index[i]] and held[index[j]])
-               and (kind in ("loop", "cross_session") or shared.get((min(i, j), max(i, j)), 0) < cfg.min_shared)]
+               and (kind in ("loop", "cross_session", "rotation") or shared.get((min(i, j), max(i, j)), 0) < cfg.min_shared)]
     before = observation_errors(poses0, K, cam, pidx, uv, pts)
     run = replace(ba, iterations=cfg.iterations)
     poses, pts_ba, err, K_ba = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between,

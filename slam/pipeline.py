@@ -28,6 +28,7 @@ from .geometry_est import scaled_pose
 from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
+from .rotation_factors import RotationFactorConfig, rotation_factors
 from .run_graph import RunGraph
 from .track_linking import TrackLinkingConfig, link_tracks
 from .tracker import Tracker, TrackerConfig
@@ -117,7 +118,7 @@ def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predict
     passes = max(1, int(gba["focal_passes"])) if gba["refine_focal"] else 1
     focal, seconds = [], 0.0
     for p in range(passes):
-        res = run_sequence(seq, cfg, source, predictor, reference, max_frames, progress, session)
+        res = run_sequence(seq, pass_config(cfg, p + 1), source, predictor, reference, max_frames, progress, session)
         seconds += res.seconds
         st = res.final_adjustment.get("global_ba") or {}
         if "focal_after" not in st:  # the adjustment did not run: nothing to start the next pass from
@@ -135,6 +136,14 @@ def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predict
         res.final_adjustment["focal_passes"] = focal
     res.seconds, res.fps = seconds, len(res.poses) / max(seconds, 1e-9)
     return res
+
+
+def pass_config(cfg: dict, p: int) -> dict:
+    """The config of self-calibration pass ``p`` (1-based): ``rotation_factors`` off before its ``from_pass``."""
+    rot = cfg["rotation_factors"]
+    if not rot["enabled"] or p >= int(rot["from_pass"]):
+        return cfg
+    return {**cfg, "rotation_factors": {**rot, "enabled": False}}
 
 
 def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None,
@@ -237,7 +246,11 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
     graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
     live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
-    poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
+    if cfg["backend"]["rescale_non_keyframes"]:  # the segment factors already hold the merge's scale
+        tracked = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
+        poses = np.stack(be.interpolate_non_keyframes(before, live_after, tracked, be.segment_scales(before, live_after)))
+    else:
+        poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0
     return RunResult(
         poses=poses, poses_frontend=frontend_poses, poses_graph=graph_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
@@ -279,8 +292,14 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
         st = link_tracks(live, K, tracker.hw, link)
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
                  st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
+    factors = bk.graph.relative_factors()
+    rot = RotationFactorConfig(**cfg["rotation_factors"])
+    if rot.enabled and gba.applies(len(live)):
+        extra = rotation_factors(live, K, rot, tracker.hw, int(cfg["seed"]))
+        log.info("%d two-view rotation factors for the final adjustment", len(extra))
+        factors = factors + extra
     try:
-        stats = adjust_all(live, K, bk.graph.relative_factors(), anchors, gba, LocalBAConfig(**cfg["local_ba"]))
+        stats = adjust_all(live, K, factors, anchors, gba, LocalBAConfig(**cfg["local_ba"]))
     except RuntimeError as e:  # gtsam failed inside the solve, before anything was written back
         log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
         stats = None

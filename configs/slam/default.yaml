@@ -93,11 +93,21 @@ global_ba:                   # at the end: all live keyframes and tracks, with t
   refine_focal: false        # also estimate the focal length (self-calibration; on in kitti.yaml and kitti_sift.yaml)
   focal_passes: 1            # with refine_focal: track the sequence again with the refined focal length, this many runs in all
 
+rotation_factors:            # final adjustment: relative rotations of consecutive keyframes from the essential matrix
+  enabled: false             #   of all their matches (slam.rotation_factors): better rotations, worse scale (README)
+  from_pass: 2               # with global_ba.focal_passes: the first pass that gets them (they need the refined focal length)
+  sigma_deg: 0.02
+  ratio: 0.8
+  ransac_px: 0.5
+  min_inliers: 30
+
 backend:
   robust: cauchy
   robust_param: 1.0
   prior_sigmas: [0.05, 0.05, 0.05, 0.5, 0.5, 0.5]      # PoseNet / motion-model links (rad, m)
   reference_prior_sigmas: [0.5, 0.5, 0.5, 5.0, 5.0, 5.0]  # soft anchor of the first keyframe with --reference
+  rescale_non_keyframes: false  # frames keep their place between their keyframe and the next when the final solve
+                             #   changes that distance (on in kitti_sift.yaml; KITTI 07 SIFT RPE 0.021 -> 0.014 m)
   loop_sigma_scale: 2.0      # closures: sigmas of a tracking edge with the same inliers, times this
   session_merge: true        # --reference: solve the run alone, then bring it over by a Sim(3) fitted to its closures (slam.merge)
   merge_min_spread: 0.1      # ... the scale is fitted only if the closures spread over this fraction of the run (RMS)

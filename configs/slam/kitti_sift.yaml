@@ -3,8 +3,12 @@
 # on the slow turns; ORB's do not, and it is better off with kitti.yaml.
 # Before the final bundle adjustment, keyframes up to 12 apart are matched and their landmark tracks joined.
 # The final adjustment also estimates the focal length, and the sequence is then tracked a second time with it.
+# Frames between keyframes keep their place between their keyframe and the next (backend.rescale_non_keyframes).
 # KITTI 07 excerpt (160 frames, ATE Sim(3), seeds 0 / 1 / 2 / 3 / 4):
-#   this file                                 0.094 / 0.096 / 0.101 / 0.092 / 0.097 m (mean 0.096; f 707.1 -> 696-698 px)
+#   this file                                 0.093 / 0.095 / 0.105 / 0.090 / 0.095 m (mean 0.096; f 707.1 -> 696-698 px;
+#                                             RPE 0.014 m per frame)
+#   frames rigid with their keyframe          0.094 / 0.096 / 0.101 / 0.092 / 0.097 m (mean 0.096; RPE 0.021 m)
+#   with rotation_factors.enabled=true        0.103 / 0.099 / 0.122 / 0.118 / 0.119 m (better rotations, worse scale: README)
 #   one pass (global_ba.focal_passes=1)       0.099 / 0.104 / 0.113 / 0.104 / 0.122 m (mean 0.108)
 #   no focal refinement                       0.122 / 0.151 / 0.166 / 0.152 / 0.156 m (mean 0.149)
 #   without track_linking either (seeds 0-2)  0.204 / 0.213 / 0.249 m; kitti.yaml: 0.404 / 0.409 / 0.439 m
@@ -23,3 +27,5 @@ track_linking:
 global_ba:
   refine_focal: true
   focal_passes: 2
+backend:
+  rescale_non_keyframes: true

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.backend import PoseGraph, interpolate_non_keyframes, noise_from_inliers
+from slam.backend import PoseGraph, interpolate_non_keyframes, noise_from_inliers, segment_scales
 
 ODO_SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])
 LOOP_SIGMAS = ODO_SIGMAS
@@ -196,6 +196,31 @@ def test_interpolate_non_keyframes():
     np.testing.assert_allclose(out[2] @ np.array([0, 0, 0, 1.0]), after[1] @ p)
     with pytest.raises(ValueError, match="keyframe 5"):
         interpolate_non_keyframes(before, after, [(5, np.eye(4))])
+
+
+def test_segment_scales_and_rescaled_frames_keep_their_place_between_keyframes():
+    # keyframes on a line at z = 0, 1, 3 (steps 1 and 2); afterwards 0, 1.5, 3.5 and the frame
+    # half-way between the first two: it should stay half-way, at 0.75
+    before = {0: np.eye(4), 1: _pose([0, 0, 0], [0, 0, 1.0]), 2: _pose([0, 0, 0], [0, 0, 3.0])}
+    after = {0: np.eye(4), 1: _pose([0, 0, 0], [0, 0, 1.5]), 2: _pose([0, 0, 0], [0, 0, 3.5])}
+    sc = segment_scales(before, after)
+    assert sc == pytest.approx({0: 1.5, 1: 1.0, 2: 1.0})
+    half = _pose([0, 0, 0], [0, 0, 0.5])
+    out = interpolate_non_keyframes(before, after, [(0, half), (2, half)], scales=sc)
+    np.testing.assert_allclose(out[0][:3, 3], [0, 0, 0.75], atol=1e-12)
+    np.testing.assert_allclose(out[1][:3, 3], [0, 0, 4.0], atol=1e-12)  # the last keyframe: its predecessor's factor
+    # rotated keyframes: the factor scales the offset in the keyframe's frame, rotations stay rigid
+    rel = _pose([0.02, -0.01, 0.03], [0.2, 0.1, 0.4])
+    after_r = {k: _pose([0, 0.3, 0], [1, 2, 3]) @ T for k, T in after.items()}
+    got = interpolate_non_keyframes(before, after_r, [(0, rel)], scales=segment_scales(before, after_r))[0]
+    want = after_r[0] @ np.block([[rel[:3, :3], 1.5 * rel[:3, 3:]], [np.zeros((1, 3)), np.ones((1, 1))]])
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    # keyframes that had not moved apart take the median of the others
+    before[3], after[3] = before[2].copy(), after[2].copy()
+    before[4], after[4] = _pose([0, 0, 0], [0, 0, 5.0]), _pose([0, 0, 0], [0, 0, 7.5])
+    sc = segment_scales(before, after)
+    assert sc[2] == pytest.approx(np.median([1.5, 1.0, 2.0]))
+    assert segment_scales({0: np.eye(4)}, {0: np.eye(4)}) == {0: 1.0}
 
 
 def _kitti_vo_poses() -> list[np.ndarray]:

@@ -1,0 +1,82 @@
+"""Two-view rotation factors for the final bundle adjustment: the relative rotation of consecutive
+keyframes from the essential matrix of all their matches.
+
+Why: the adjustment sees only landmark tracks with depth, and in monocular driving those are the
+near, well-triangulated points; the distant ones that pin rotation best never get a depth. A
+five-point solve on every descriptor match between two keyframes uses them too. On KITTI 07 (SIFT,
+kitti_sift.yaml, seeds 0 / 1) the adjusted rotations alone leave 0.066 / 0.055 m of ATE (the estimate with
+the ground-truth translations), with these factors 0.043 / 0.034 m. The step lengths get worse, though (the
+slow first turn 4-6 % short), and so does the ATE over seeds 0-4 (mean 0.096 -> 0.112 m): the stage is off
+by default and in every shipped config.
+
+The essential matrix depends on the focal length, so the factors are only added in the passes that
+track with the self-calibrated one (``from_pass``): at the calibrated 707 px they hold the focal length
+there, and the adjustment loses the smaller one that fits these images better (see slam.pipeline.
+run_self_calibrated).
+
+Each factor is a ``BetweenFactorPose3`` whose translation is left free (sigma ``1e3`` m against steps of
+about a metre): only the rotation is measured.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from typing import Optional
+
+import gtsam
+import numpy as np
+
+from .geometry_est import inv_pose, pose_essential
+from .matching import match
+from .types import Keyframe
+
+FREE_TRANSLATION_SIGMA = 1e3  # m: the factor's translation part carries no information
+
+
+@dataclass
+class RotationFactorConfig:
+    """configs/slam/default.yaml, section ``rotation_factors``."""
+
+    enabled: bool = False
+    from_pass: int = 2          # with global_ba.focal_passes: first pass (1-based) that gets the factors
+    sigma_deg: float = 0.02     # rotation noise per axis
+    ratio: float = 0.8          # Lowe ratio of the matches
+    ransac_px: float = 0.5      # essential-matrix RANSAC threshold
+    min_inliers: int = 30       # pairs with fewer are left without a factor
+
+
+def two_view_rotation(a: Keyframe, b: Keyframe, K: np.ndarray, cfg: RotationFactorConfig,
+                      hw: Optional[tuple[int, int]] = None, seed: int = 0) -> Optional[tuple[np.ndarray, int]]:
+    """``(R_a_b (3, 3), inliers)``: the rotation of b's camera in a's frame from the essential matrix of
+    all mutual matches between the two keyframes (pycolmap's LO-RANSAC, refined on its inliers), or
+    None when fewer than ``cfg.min_inliers`` matches support it. ``hw``: image (h, w), by default
+    from the principal point."""
+    m = match(a.feats.descriptors, b.feats.descriptors, a.feats.kind, cfg.ratio, True)
+    if len(m) < max(cfg.min_inliers, 5):
+        return None
+    got = pose_essential(a.feats.keypoints[m[:, 0]], b.feats.keypoints[m[:, 1]], K, max_error_px=cfg.ransac_px,
+                         hw=hw, min_inliers=cfg.min_inliers, seed=seed, min_parallax_deg=0.0)
+    if got is None:
+        return None
+    T_b_a, inliers = got
+    return T_b_a[:3, :3].T, int(inliers.sum())
+
+
+def rotation_factors(keyframes: list[Keyframe], K: np.ndarray, cfg: RotationFactorConfig,
+                     hw: Optional[tuple[int, int]] = None, seed: int = 0) -> list[tuple]:
+    """Pose-graph style factors ``("rotation", id_a, id_b, T_a_b (4, 4), noise)`` between consecutive
+    ``keyframes`` (oldest first) of one descriptor kind; the translation of ``T_a_b`` is the current
+    one and its noise is :data:`FREE_TRANSLATION_SIGMA`."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, np.radians(cfg.sigma_deg)),
+                                                   np.full(3, FREE_TRANSLATION_SIGMA)])
+    out = []
+    for a, b in zip(keyframes[:-1], keyframes[1:]):
+        if a.feats.kind != b.feats.kind:
+            continue
+        got = two_view_rotation(a, b, K, cfg, hw, seed)
+        if got is None:
+            continue
+        T = inv_pose(np.asarray(a.T_world_cam, np.float64)) @ np.asarray(b.T_world_cam, np.float64)
+        T[:3, :3] = got[0]
+        out.append(("rotation", a.kf_id, b.kf_id, T, noise))
+    return out
