@@ -341,18 +341,29 @@ class PoseGraph:
         return int(self._graph.size()) + len(self._closures)
 
 
-def segment_scales(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[int, np.ndarray]) -> dict[int, float]:
-    """Per keyframe id, the factor by which optimisation changed its distance to the next keyframe
-    (by id; the last keyframe takes its predecessor's). Keyframes that did not move apart before
-    (distance under 1e-9) take the median factor of the others, 1 if there are none."""
+def segment_scales(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[int, np.ndarray],
+                   segment_of: Optional[dict[int, int]] = None) -> dict[int, float]:
+    """Per keyframe id, the factor by which optimisation changed its distance to the next keyframe (by id).
+
+    A keyframe without a next one in its tracking segment (``segment_of``: id -> segment; the last one,
+    or the last before a tracking loss, whose jump to the next segment says nothing about its frames'
+    scale) takes its predecessor's factor. Keyframes that did not move apart before (under 1e-9), and
+    a segment's only keyframe, take the median factor of the others, 1 if there are none."""
     ids = sorted(k for k in kf_poses_after if k in kf_poses_before)
+    seg = (lambda k: segment_of.get(k, 0)) if segment_of else (lambda k: 0)  # noqa: E731
     dist = lambda poses, a, b: float(np.linalg.norm(poses[b][:3, 3] - poses[a][:3, 3]))  # noqa: E731
-    ratios = {a: dist(kf_poses_after, a, b) / dist(kf_poses_before, a, b)
-              for a, b in zip(ids[:-1], ids[1:]) if dist(kf_poses_before, a, b) > 1e-9}
+    ratios = {a: dist(kf_poses_after, a, b) / dist(kf_poses_before, a, b) for a, b in zip(ids[:-1], ids[1:])
+              if seg(a) == seg(b) and dist(kf_poses_before, a, b) > 1e-9}
     fallback = float(np.median(list(ratios.values()))) if ratios else 1.0
-    out = {k: ratios.get(k, fallback) for k in ids}
-    if len(ids) > 1 and ids[-2] in ratios:
-        out[ids[-1]] = ratios[ids[-2]]
+    out = {}
+    for n, k in enumerate(ids):
+        prev = ids[n - 1] if n else None
+        if k in ratios:
+            out[k] = ratios[k]
+        elif prev in ratios and seg(prev) == seg(k) and (n + 1 == len(ids) or seg(ids[n + 1]) != seg(k)):
+            out[k] = ratios[prev]  # the end of a segment
+        else:
+            out[k] = fallback
     return out
 
 

@@ -248,7 +248,9 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
     if cfg["backend"]["rescale_non_keyframes"]:  # the segment factors already hold the merge's scale
         tracked = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
-        poses = np.stack(be.interpolate_non_keyframes(before, live_after, tracked, be.segment_scales(before, live_after)))
+        segments = {k: kf.segment for k, kf in tracker.keyframes.items()}
+        scales = be.segment_scales(before, live_after, segments)
+        poses = np.stack(be.interpolate_non_keyframes(before, live_after, tracked, scales))
     else:
         poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
     seconds = time.perf_counter() - t0

@@ -221,6 +221,14 @@ def test_segment_scales_and_rescaled_frames_keep_their_place_between_keyframes()
     sc = segment_scales(before, after)
     assert sc[2] == pytest.approx(np.median([1.5, 1.0, 2.0]))
     assert segment_scales({0: np.eye(4)}, {0: np.eye(4)}) == {0: 1.0}
+    # a tracking loss after keyframe 1: its jump to the new segment (2 -> 10 m) does not scale its frames
+    seg_before = {0: np.eye(4), 1: _pose([0, 0, 0], [0, 0, 1.0]), 2: _pose([0, 0, 0], [0, 0, 3.0]),
+                  3: _pose([0, 0, 0], [0, 0, 4.0])}
+    seg_after = {0: np.eye(4), 1: _pose([0, 0, 0], [0, 0, 2.0]), 2: _pose([0, 0, 0], [0, 0, 10.0]),
+                 3: _pose([0, 0, 0], [0, 0, 10.5])}
+    sc = segment_scales(seg_before, seg_after, {0: 0, 1: 0, 2: 1, 3: 1})
+    assert sc == pytest.approx({0: 2.0, 1: 2.0, 2: 0.5, 3: 0.5})
+    assert segment_scales(seg_before, seg_after)[1] == pytest.approx(4.0)  # without the segments: the jump
 
 
 def _kitti_vo_poses() -> list[np.ndarray]:

@@ -170,3 +170,21 @@ def test_sift_with_track_linking(tmp_path, caplog):
     K = np.load(tmp_path / "session.npz")["K"]  # the saved keyframes carry the refined focal length
     np.testing.assert_allclose(K[:, 0, 0], b1)
     np.testing.assert_allclose(K[:, 1, 1], b1)
+
+
+def test_rotation_factors_and_rescaled_frames_end_to_end(tmp_path, caplog):
+    """Both options of the final solve switched on for a short ORB run: the factors reach the adjustment
+    (from the first pass here: one pass without refine_focal) and every frame still gets a finite pose."""
+    _need_data()
+    with caplog.at_level("INFO", logger="slam.pipeline"):
+        rc = main(["--sequence", "kitti_07", "--data-root", str(DATA), "--max-frames", "12", "--out", str(tmp_path),
+                   *FAST, "--set", "keyframe.max_frames=5", "--set", "rotation_factors.enabled=true",
+                   "--set", "rotation_factors.from_pass=1", "--set", "backend.rescale_non_keyframes=true"])
+    assert rc == 0
+    msgs = [r.getMessage() for r in caplog.records if "two-view rotation factors" in r.getMessage()]
+    assert len(msgs) == 1 and int(msgs[0].split()[0]) > 0, msgs
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    n = int(msgs[0].split()[0])
+    assert m["final_adjustment"]["global_ba"]["edges"] >= n - 1  # the one between the two held keyframes is left out
+    poses = np.loadtxt(tmp_path / "trajectory.kitti.txt")
+    assert poses.shape == (12, 12) and np.isfinite(poses).all()
