@@ -10,8 +10,9 @@ take up a gradual change of scale along the loop, which is what a Sim(3) graph w
 Pose-graph edges between keyframes that share enough tracks are left out: the reprojections of
 those tracks hold the same information, and counting it twice would pin the drifted scale.
 Keyframes with few shared tracks (tracking loss, PoseNet links) keep their edges, so every pose
-stays constrained. Closures and two-view rotation factors (slam.rotation_factors) are always kept. The first ``held`` live keyframes and every reference keyframe stay where the
-pose graph put them (gauge and scale).
+stays constrained. Closures and two-view rotation factors (slam.rotation_factors) are always kept.
+``held`` consecutive live keyframes (the first ones, or ``held_at`` into the run) and every reference
+keyframe stay where the pose graph put them (gauge and scale).
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ class GlobalBAConfig:
 
     enabled: bool = True
     iterations: int = 15
-    held: int = 2            # first live keyframes held at their pose-graph poses (>= 2: monocular scale)
+    held: int = 2            # live keyframes held at their pose-graph poses (>= 2: monocular scale) ...
+    held_at: float = 0.0     # ... starting this far into the run (fraction of the live keyframes; 0: the first ones)
     min_shared: int = 20     # keyframe pairs observing this many common tracks drop their pose-graph edge
     max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
     after_merge: bool = False  # also after a session merge (see slam.pipeline._global_adjust for why not)
@@ -41,6 +43,18 @@ class GlobalBAConfig:
         """Whether a run of ``n_keyframes`` live keyframes gets the adjustment (more than the held ones,
         at most ``max_keyframes``)."""
         return self.enabled and self.held < n_keyframes <= self.max_keyframes
+
+
+def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:
+    """Index of the first held keyframe of a run of ``n_keyframes``: ``held_at`` of the way in, so that
+    all ``held`` fit.
+
+    Why not always the first: they are held at the poses tracking gave them, and at the slow start of
+    a drive those carry the least parallax; with rotation factors (slam.rotation_factors) the first
+    turn then came out 5-6 % short on KITTI 07, held at 0.4 of the run 1-2 %."""
+    if not 0.0 <= cfg.held_at <= 1.0:
+        raise ValueError(f"global_ba.held_at must be in [0, 1], got {cfg.held_at}")
+    return int(min(int(cfg.held_at * n_keyframes), max(0, n_keyframes - max(1, cfg.held))))
 
 
 def shared_tracks(keyframes: list[Keyframe]) -> dict[tuple[int, int], int]:
@@ -79,7 +93,8 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
     poses0 = [np.asarray(kf.T_world_cam, np.float64) for kf in keyframes] + \
              [np.asarray(anchors[k], np.float64) for k in held_only]
     held = np.zeros(len(poses0), bool)
-    held[:max(1, cfg.held)] = True
+    first = held_start(len(keyframes), cfg)
+    held[first:first + max(1, cfg.held)] = True
     held[len(keyframes):] = True
     shared = shared_tracks(keyframes)
     between = [(index[i], index[j], T, noise) for kind, i, j, T, noise in factors

@@ -85,7 +85,8 @@ track_linking:               # before global_ba: match keyframes min_gap..max_ga
 global_ba:                   # at the end: all live keyframes and tracks, with the pose graph's closures (gtsam)
   enabled: true
   iterations: 15
-  held: 2                    # first live keyframes held at their pose-graph poses (gauge and monocular scale)
+  held: 2                    # live keyframes held at their pose-graph poses (gauge and monocular scale) ...
+  held_at: 0.0               # ... from this far into the run (fraction of the keyframes; 0: the first; kitti_sift.yaml 0.4)
   min_shared: 20             # keyframe pairs with this many common tracks drop their pose-graph edge
   max_keyframes: 400         # longer runs keep the pose-graph result
   after_merge: false         # --reference: keep the merged pose-graph result (the adjustment undid the merge's bend:
@@ -94,7 +95,7 @@ global_ba:                   # at the end: all live keyframes and tracks, with t
   focal_passes: 1            # with refine_focal: track the sequence again with the refined focal length, this many runs in all
 
 rotation_factors:            # final adjustment: relative rotations of consecutive keyframes from the essential matrix
-  enabled: false             #   of all their matches (slam.rotation_factors): better rotations, worse scale (README)
+  enabled: false             #   of all their matches (slam.rotation_factors); on in kitti_sift.yaml, with global_ba.held_at 0.4
   from_pass: 2               # with global_ba.focal_passes: the first pass that gets them (they need the refined focal length)
   sigma_deg: 0.02
   ratio: 0.8

@@ -3,7 +3,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from slam.global_ba import GlobalBAConfig, adjust_all, shared_tracks
+from slam.global_ba import GlobalBAConfig, adjust_all, held_start, shared_tracks
 from slam.local_ba import LocalBAConfig
 
 from test_local_ba import K, _kf, _observe, _pose_err, _rot  # same folder: pytest puts it on sys.path
@@ -151,3 +151,25 @@ def test_refine_focal_needs_square_pixels():
     K_rect[1, 1] *= 1.01
     with pytest.raises(ValueError, match="square pixels"):
         adjust_all(kfs, K_rect, [], {}, GlobalBAConfig(refine_focal=True), LocalBAConfig())
+
+
+def test_held_keyframes_can_sit_inside_the_run():
+    """held_at=0.5: keyframes 5 and 6 of 10 are held, and the rest of the noise-free drifted chain comes back
+    as the truth up to the similarity those two fix (their rotations are true, their distance drifted)."""
+    poses, X = _chain()
+    kfs = _drifted_keyframes(poses, X, noise_px=0.0)
+    cfg = GlobalBAConfig(iterations=30, held_at=0.5)
+    m = held_start(len(kfs), cfg)
+    assert m == 5
+    held = [kf.T_world_cam.copy() for kf in kfs[m:m + 2]]
+    assert adjust_all(kfs, K, [], {}, cfg, LocalBAConfig()) is not None
+    for kf, T in zip(kfs[m:m + 2], held):
+        np.testing.assert_array_equal(kf.T_world_cam, T)
+    s = np.linalg.norm(held[1][:3, 3] - held[0][:3, 3]) / np.linalg.norm(poses[m + 1][:3, 3] - poses[m][:3, 3])
+    assert abs(s - 1) > 0.1  # the held pair drifted: the solution is a scaled truth, not the truth
+    for kf, T in zip(kfs, poses):
+        np.testing.assert_allclose(kf.T_world_cam[:3, 3] - held[0][:3, 3], s * (T[:3, 3] - poses[m][:3, 3]), atol=2e-3)
+        assert _pose_err(kf.T_world_cam, T)[0] < 0.01
+    assert held_start(10, GlobalBAConfig(held_at=1.0)) == 8 and held_start(1, GlobalBAConfig(held_at=0.5)) == 0
+    with pytest.raises(ValueError, match="held_at"):
+        held_start(10, GlobalBAConfig(held_at=1.5))
