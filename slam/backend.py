@@ -370,7 +370,7 @@ def segment_scales(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[
 def interpolate_non_keyframes(kf_poses_before: dict[int, np.ndarray], kf_poses_after: dict[int, np.ndarray],
                               frame_to_kf: list[tuple[int, np.ndarray]],
                               scales: Optional[dict[int, float]] = None) -> list[np.ndarray]:
-    """Move every frame rigidly with its keyframe after optimisation.
+    """Move every frame with its keyframe after optimisation: rigidly, or with its offset scaled by ``scales``.
 
     Args:
         kf_poses_before: keyframe ``T_world_kf`` before optimisation (used only to check the ids agree).
@@ -381,7 +381,7 @@ def interpolate_non_keyframes(kf_poses_before: dict[int, np.ndarray], kf_poses_a
             their distance), or None for none.
 
     Returns:
-        per frame, ``T_world_frame = T_world_kf(after) @ T_kf_frame`` as (4, 4) float64.
+        per frame, ``T_world_frame = T_world_kf(after) @ T_kf_frame`` (its translation scaled) as (4, 4) float64.
     """
     out = []
     for f, (kf_id, T_kf_frame) in enumerate(frame_to_kf):

@@ -20,7 +20,6 @@ about a metre): only the rotation is measured.
 from __future__ import annotations
 
 from dataclasses import dataclass
-
 from typing import Optional
 
 import gtsam
@@ -52,11 +51,9 @@ def two_view_rotation(a: Keyframe, b: Keyframe, K: np.ndarray, cfg: RotationFact
     None when fewer than ``cfg.min_inliers`` matches support it. ``hw``: image (h, w), by default
     from the principal point."""
     m = match(a.feats.descriptors, b.feats.descriptors, a.feats.kind, cfg.ratio, True)
-    if len(m) < max(cfg.min_inliers, 5):
-        return None
     got = pose_essential(a.feats.keypoints[m[:, 0]], b.feats.keypoints[m[:, 1]], K, max_error_px=cfg.ransac_px,
-                         hw=hw, min_inliers=cfg.min_inliers, seed=seed, min_parallax_deg=0.0)
-    if got is None:
+                         hw=hw, min_inliers=cfg.min_inliers, seed=seed)
+    if got is None:  # also when there are fewer matches than min_inliers (or 8)
         return None
     T_b_a, inliers = got
     return T_b_a[:3, :3].T, int(inliers.sum())

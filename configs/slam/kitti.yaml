@@ -5,7 +5,7 @@
 # (mean 0.190; f 707.1 -> 687-697 px); with the frames between keyframes left rigid (backend.rescale_non_keyframes
 # false) 0.255 / 0.201 / 0.174 / 0.180 / 0.150 m (mean 0.192); without the focal refinement either
 # 0.236 / 0.305 / 0.286 / 0.255 / 0.386 m (mean 0.294),
-# without track_linking either (seeds 0-2) 0.244 / 0.323 / 0.294 m. For SIFT use kitti_sift.yaml (mean 0.096 m).
+# without track_linking either (seeds 0-2) 0.244 / 0.323 / 0.294 m. For SIFT use kitti_sift.yaml (mean 0.090 m).
 # python -m slam.run --sequence kitti_07 --data-root ../shared/data --frontend orb --config configs/slam/kitti.yaml
 keyframe:
   min_inliers: 60
