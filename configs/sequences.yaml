@@ -20,6 +20,18 @@ sequences:
   # cross-domain feature loss, so that the evaluation town's ground truth is never trained on.
   synthetic_day_town1:   {type: synthetic, condition: day,   seed: 1, frames: 300, size: [192, 640]}
   synthetic_night_town1: {type: synthetic, condition: night, seed: 1, frames: 300, size: [192, 640]}
+  # Training towns of the self-supervised model (configs/train/defeat.yaml) ...
+  synthetic_day_town2:   {type: synthetic, condition: day,   seed: 2, frames: 300, size: [192, 640]}
+  synthetic_night_town2: {type: synthetic, condition: night, seed: 2, frames: 300, size: [192, 640]}
+  synthetic_day_town3:   {type: synthetic, condition: day,   seed: 3, frames: 300, size: [192, 640]}
+  synthetic_night_town3: {type: synthetic, condition: night, seed: 3, frames: 300, size: [192, 640]}
+  synthetic_day_town4:   {type: synthetic, condition: day,   seed: 4, frames: 300, size: [192, 640]}
+  synthetic_night_town4: {type: synthetic, condition: night, seed: 4, frames: 300, size: [192, 640]}
+  synthetic_day_town5:   {type: synthetic, condition: day,   seed: 5, frames: 300, size: [192, 640]}
+  synthetic_night_town5: {type: synthetic, condition: night, seed: 5, frames: 300, size: [192, 640]}
+  # ... and the held-out town its depth and features are scored on (never trained or tuned on).
+  synthetic_day_holdout:   {type: synthetic, condition: day,   seed: 7, frames: 300, size: [192, 640]}
+  synthetic_night_holdout: {type: synthetic, condition: night, seed: 7, frames: 300, size: [192, 640]}
 
   # KITTI odometry 00-10 (ground-truth poses). cameras: the first camera folder present is used
   # (2 = left colour, 0 = left grey). The shared excerpt of 07 holds image_0 frames 0-159 only.

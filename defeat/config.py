@@ -51,6 +51,13 @@ DEFAULTS: dict[str, Any] = {
         "automask": True,
         "min_reprojection": True,
         "num_scales": 4,
+        "feat_warp_warmup": 0,       # steps before the feature-warp loss trains depth and pose
+        # Known-warp positives (defeat.losses.known_warp): contrastive loss between each target frame
+        # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
+        "known_warp_weight": 0.0,
+        "known_warp_night_prob": 0.75,
+        "known_warp_max_shift": 0.25,
+        "compile": False,            # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
     },
     "train": {
         "batch_size": 4,

@@ -1,6 +1,6 @@
 """Differentiable two-view geometry of DeFeat-Net's correspondence module (paper eq. 1, 4-6, 9-10).
 
-Conventions (DESIGN.md): OpenCV camera frame (x right, y down, z forward); ``T_a_b`` maps points
+Conventions (docs/architecture.md): OpenCV camera frame (x right, y down, z forward); ``T_a_b`` maps points
 of frame b into frame a; pixel centres sit at integer coordinates ``(u, v)`` with ``u`` along the
 width; bilinear sampling uses ``grid_sample(align_corners=False, padding_mode="border")`` with the
 normalised coordinate ``x = (2u + 1) / W - 1``. ``K`` is always in pixels of the map it is used

@@ -10,7 +10,9 @@ import torch
 from torch import nn
 
 from .config import DEFAULTS
+from .data.night_style import NightStyle, night_style
 from .geometry import pose_vec_to_mat
+from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
 from .losses.objective import LossConfig, defeat_objective
 from .nets import NetConfig, build_networks
@@ -45,13 +47,13 @@ class DeFeatModel(nn.Module):
         return "feat" in self.nets
 
     def pose(self, src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-        """(B, 3, h, w) x 2 -> (B, 4, 4) ``T_dst_src`` (eq. 2 with the DESIGN.md convention)."""
+        """(B, 3, h, w) x 2 -> (B, 4, 4) ``T_dst_src`` (eq. 2 with the docs/architecture.md convention)."""
         axisangle, translation = self.nets["pose"](src, dst)
         return pose_vec_to_mat(axisangle, translation)
 
     def forward(self, images: torch.Tensor | None, K: torch.Tensor | None, net_in: torch.Tensor | None = None,
                 generator: torch.Generator | None = None,
-                cross: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+                cross: dict[str, torch.Tensor] | None = None, step: int | None = None) -> dict[str, torch.Tensor]:
         """Loss terms of a batch of triplets.
 
         Args:
@@ -61,9 +63,11 @@ class DeFeatModel(nn.Module):
             cross: a batch of :meth:`defeat.data.aligned.AlignedPairs.batch` for the cross-domain term
                 (its weight is ``cross_domain.weight``), or None. With ``images`` None only this term is
                 computed (``train.objective: cross_domain``).
+            step: the training step, for ``loss.feat_warp_warmup`` (None: warm-up over).
         Returns:
             the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...), with
-            "cross_domain" (unweighted) when ``cross`` is given.
+            "cross_domain" (unweighted) when ``cross`` is given and "known_warp" (unweighted) when
+            ``loss.known_warp_weight`` > 0.
         """
         if images is None:
             if cross is None:
@@ -80,16 +84,38 @@ class DeFeatModel(nn.Module):
         dst = torch.cat([inputs[-1], inputs[1]])
         T = self.pose(src, dst)
         poses = {-1: T[:B], 1: T[B:]}
-        feats = None
+        feats, warped = None, None
+        lc = self.loss_cfg
+        known = self.use_features and lc.known_warp_weight > 0
         if self.use_features:
-            # One FeatNet call over all 3B frames (eq. 3).
-            f = self.nets["feat"](net_in.flatten(0, 1)).unflatten(0, (B, 3))
-            feats = {k: f[:, i] for i, k in enumerate((-1, 0, 1))}
-        out = defeat_objective(frames, disps, poses, K, feats, self.loss_cfg, generator=generator)
+            # One FeatNet call over all 3B frames (eq. 3), and the B warped views of the targets.
+            stack = net_in.flatten(0, 1)
+            if known:
+                M, views = self.warped_views(images[:, 1], generator)
+                stack = torch.cat([stack, views])
+            f = self.nets["feat"](stack)
+            feats = {k: f[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
+            warped = f[3 * B:]
+        scale = 1.0 if step is None or step >= lc.feat_warp_warmup else 0.0
+        out = defeat_objective(frames, disps, poses, K, feats, lc, generator=generator, feat_warp_scale=scale)
+        if known:
+            out["known_warp"] = known_warp_contrastive(
+                feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,
+                lc.global_min_dist, generator).loss
+            out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)
             out["loss"] = out["loss"] + self.cross_cfg["weight"] * out["cross_domain"]
         return out
+
+    def warped_views(self, images: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Random known warps (B, 2, 3) of (B, 3, h, w) frames and the night-style warped views."""
+        g = generator if generator is not None and generator.device.type == "cpu" else \
+            torch.Generator().manual_seed(int(torch.randint(2**62, (1,))))
+        B, _, h, w = images.shape
+        M = random_similarity(B, h, w, g, WarpRange(max_shift=self.loss_cfg.known_warp_max_shift))
+        style = NightStyle(prob=self.loss_cfg.known_warp_night_prob)
+        return M, night_style(warp_image(images, M), g, style)
 
     def cross_domain(self, cross: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Cross-domain contrastive loss of a batch of aligned pairs (one FeatNet call for both runs)."""

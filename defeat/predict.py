@@ -37,7 +37,7 @@ class DeFeatPredictor:
     """Load the networks once; answer batched queries at the network resolution.
 
     Depth is in the network's units: a monocular model knows depth only up to one
-    global scale (DESIGN.md), so callers that need metres must supply the scale.
+    global scale (docs/architecture.md), so callers that need metres must supply the scale.
     """
 
     def __init__(self, cfg: dict, model: DeFeatModel, device: torch.device, source: str = "") -> None:

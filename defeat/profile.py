@@ -114,20 +114,33 @@ def profile_training(model: DeFeatModel, cfg: dict, size: tuple[int, int], batch
 
     images = b["images"]
     centre = images[:, 1]
-    # The same calls the model's forward makes: DispNet on B targets, PoseNet on 2B pairs, FeatNet on 3B frames.
+    # The same calls the model's forward makes: DispNet on B targets, PoseNet on 2B pairs, FeatNet on 3B frames
+    # (and on the B warped views when the known-warp term is on).
     src = torch.cat([centre, centre])
     dst = torch.cat([images[:, 0], images[:, 2]])
+    feat_in = images.flatten(0, 1)
+    if model.loss_cfg.known_warp_weight > 0:
+        feat_in = torch.cat([feat_in, centre])
 
     def bare_fwd_bwd():
         model.zero_grad(set_to_none=True)
         total = _output_sum(model.nets["disp"](centre)) + _output_sum(model.nets["pose"](src, dst))
         if model.use_features:
-            total = total + _output_sum(model.nets["feat"](images.flatten(0, 1)))
+            total = total + _output_sum(model.nets["feat"](feat_in))
         total.backward()
 
-    t_bare = time_call(bare_fwd_bwd, device, repeats, warmup)
-    t_full = time_call(full_step, device, repeats, warmup)
-    return {"train_step_s": t_full, "bare_fwd_bwd_s": t_bare, "train_over_bare": t_full / t_bare}
+    # Interleaved, so that a change of the machine's speed during the measurement (another process,
+    # frequency scaling) affects both sides alike; the ratio is the median of the per-round ratios.
+    for _ in range(warmup):
+        bare_fwd_bwd()
+        full_step()
+    bare, full = [], []
+    for _ in range(max(1, repeats)):
+        bare.append(time_call(bare_fwd_bwd, device, 1, 0))
+        full.append(time_call(full_step, device, 1, 0))
+    ratios = [f / b for f, b in zip(full, bare)]
+    return {"train_step_s": statistics.median(full), "bare_fwd_bwd_s": statistics.median(bare),
+            "train_over_bare": statistics.median(ratios)}
 
 
 def _size(text: str) -> tuple[int, int]:

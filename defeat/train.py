@@ -30,7 +30,7 @@ from .device import pick_device
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
 
-TERMS = ("photo", "smooth", "feat_warp", "contrastive", "cross_domain")
+TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "cross_domain")
 
 
 def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
@@ -149,7 +149,8 @@ class Trainer:
         g = step_generator(self.cfg["seed"], self.step, 100 + self.rank)
         amp = self.cfg["train"]["amp"] and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
-            out = self.model(b["images"], b["K"], b["net_in"], generator=g, cross=self.cross_batch(self.step))
+            out = self.model(b["images"], b["K"], b["net_in"], generator=g, cross=self.cross_batch(self.step),
+                             step=self.step)
         loss = out["loss"].float()
         finite = torch.isfinite(loss).float()
         if self.world > 1:  # every rank must agree to skip, or DDP would deadlock

@@ -13,6 +13,9 @@ Sections (all but multisession by default):
   ablation  full vs "no feat" checkpoint: depth abs_rel / a1 by day and by night (median scaling, no crop,
             1e-3..80 m) and ATE by night;
   features  SAND AUC (global, local) of FeatNet, ORB and SIFT descriptors, day-to-day and day-to-night;
+            FeatNet's positional-code diagnostics by day and night (``defeat.diagnose``: positional share
+            of the descriptor variance, true match beating the same pixel, the L_F argmin scale) and
+            F-matrix inliers of real RobotCar day/night pairs, same vs other place (``slam.pair_check``);
   multisession (only when asked: ``--sections multisession``, ~40 min on 2 cores) per RANSAC seed
             (``slam_seeds``), the synthetic night run alone and against that seed's day run: ATE, closures.
 

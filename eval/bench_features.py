@@ -12,6 +12,7 @@ maps, at the network resolution, are sampled at the same points rescaled.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,6 +164,18 @@ def score_pairs(pairs: list[Pair], gts: dict[str, SyntheticGT], featmaps: dict[t
 
 
 def section_features(ctx) -> dict:
+    """SAND AUC, FeatNet's positional-code diagnostics (day, night) and the RobotCar day/night pair
+    check per front end; each part fails on its own (``{"error": ...}`` in its place)."""
+    from .bench_sections import guarded  # bench_sections imports this module's callers: import on use
+
+    res = guarded(sand_section, ctx)
+    res["diagnostics"] = {c: guarded(diagnose_run, ctx, c) for c in ("day", "night")}
+    res["day_night_pairs"] = {fe: guarded(pair_check_run, ctx, fe)
+                              for fe in (f.strip() for f in ctx.cfg.pair_frontends.split(",")) if fe}
+    return res
+
+
+def sand_section(ctx) -> dict:
     """Render (or reuse) the day and night runs, predict FeatNet maps for the paired frames, score."""
     from .bench_sections import predict_depth  # the bench's one way of running defeat.predict
 
@@ -186,3 +199,36 @@ def section_features(ctx) -> dict:
                        "points_per_pair": ctx.cfg.feature_points, "render_size": list(gts["day"].size),
                        "day_day_gap": 2}
     return res
+
+
+# Keys of defeat.diagnose's JSON the bench keeps (the rest, config included, stays in its file).
+DIAGNOSE_KEYS = ("positional_share", "true_match_rate", "true_match_points", "min_flow_px", "warp_scales",
+                 "feat_warp_curve", "feat_warp_argmin_scale", "photo_warp_curve", "photo_warp_argmin_scale",
+                 "frames", "pairs", "size", "checkpoint")
+
+
+def diagnose_run(ctx, condition: str) -> dict:
+    """``python -m defeat.diagnose`` on the bench's rendered ``condition`` run; its JSON, trimmed."""
+    ck = ctx.need_checkpoint()
+    out = ctx.work / "features" / f"diagnose_{condition}.json"
+    out.unlink(missing_ok=True)  # never read a previous run's file
+    args = ["--checkpoint", ck, "--sequence", ctx.synthetic(condition), "--frames", ctx.cfg.diag_frames,
+            "--out", out]
+    if ctx.cfg.diag_size:
+        args += ["--size", "x".join(str(v) for v in ctx.cfg.diag_size)]
+    ctx.runner.module("defeat.diagnose", args, log=f"diagnose_{condition}")
+    rec = json.loads(out.read_text())
+    return {k: rec.get(k) for k in DIAGNOSE_KEYS} | {"json": str(out)}
+
+
+def pair_check_run(ctx, frontend: str) -> dict:
+    """``python -m slam.pair_check`` on the real RobotCar day/night pairs of the data root, one front end."""
+    pairs_dir = ctx.data_root / "day_night_pairs"
+    out = ctx.work / "features" / f"pair_check_{frontend}.json"
+    out.unlink(missing_ok=True)
+    args = ["--pairs-dir", pairs_dir, "--frontend", frontend, "--out", out]
+    if frontend == "defeat":
+        args += ["--checkpoint", ctx.need_checkpoint()]
+    ctx.runner.module("slam.pair_check", args, log=f"pair_check_{frontend}")
+    rec = json.loads(out.read_text())
+    return {k: rec.get(k) for k in ("pairs", "working_size", "matching", "magsac", "checkpoint")}

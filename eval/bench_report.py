@@ -95,6 +95,16 @@ def ablation_rows(s: dict) -> list[dict]:
 
 
 def feature_rows(s: dict) -> list[dict]:
+    """SAND AUC rows, then FeatNet's diagnostics and the RobotCar day/night pair check (when run)."""
+    out = sand_rows(s)
+    if "diagnostics" in s:
+        out += diagnostic_rows(s["diagnostics"])
+    if "day_night_pairs" in s:
+        out += pair_rows(s["day_night_pairs"])
+    return out
+
+
+def sand_rows(s: dict) -> list[dict]:
     if _err(s):
         return [row("features", "SAND", "AUC global", None, _err(s))]
     out = []
@@ -110,6 +120,51 @@ def feature_rows(s: dict) -> list[dict]:
             note = f"{per['pairs']} pairs, {rec['points']} points"
             out += [row("features", f"{kind}, {m}", "AUC global", rec.get("auc_global"), note),
                     row("features", f"{kind}, {m}", "AUC local", rec.get("auc_local"))]
+    return out
+
+
+def diagnostic_rows(s: dict) -> list[dict]:
+    """Per condition: positional share and true-match rate; by day also the L_F argmin scale."""
+    out = []
+    for cond in ("day", "night"):
+        d, case = s.get(cond), f"synthetic_{cond}, featnet"
+        if d is None:
+            continue
+        if _err(d):
+            out.append(row("features", case, "positional share of descriptor variance", None, _err(d)))
+            continue
+        size = "x".join(str(v) for v in d.get("size") or [])
+        out += [row("features", case, "positional share of descriptor variance", d.get("positional_share"),
+                    f"{len(d.get('frames') or [])} frames at {size}; ~1: a code of pixel position"),
+                row("features", case, "true match beats same pixel", d.get("true_match_rate"),
+                    f"{d.get('true_match_points')} matches t -> t+1, flow > {d.get('min_flow_px')} px; 0: positional")]
+        if cond == "day":
+            out.append(row("features", case, "L_F argmin translation scale", d.get("feat_warp_argmin_scale"),
+                           f"ground-truth pose, translation x s; 1: the true motion, 0: positional; "
+                           f"L_P (RGB control) argmin {d.get('photo_warp_argmin_scale')}"))
+    return out
+
+
+PAIR_LABELS = {"defeat": "featnet"}
+
+
+def pair_rows(s: dict) -> list[dict]:
+    """Per front end and RobotCar pair: F-matrix inliers same place / other place and their ratio."""
+    out = []
+    for fe, rec in s.items():
+        name = PAIR_LABELS.get(fe, fe)
+        if _err(rec):
+            out.append(row("features", f"RobotCar day/night pairs, {name}", "F inliers, same place", None, _err(rec)))
+            continue
+        size = "x".join(str(v) for v in rec.get("working_size") or [])
+        for p in rec.get("pairs", []):
+            case = f"RobotCar day/night pair {p['pair']}, {name}"
+            same, other = p["same_place"], p["other_place"]
+            out += [row("features", case, "F inliers, same place", same["inliers"],
+                        f"{same['matches']} matches at {size}"),
+                    row("features", case, "F inliers, other place", other["inliers"], f"{other['matches']} matches"),
+                    row("features", case, "same / other place inliers", p["inlier_ratio"],
+                        "random matches fit an F too: > 1 needed")]
     return out
 
 

@@ -38,10 +38,14 @@ class BenchConfig:
     feature_pairs: int = 20               # per pair kind
     feature_points: int = 2000            # ground-truth matches sampled per pair
     feature_negatives: int = 20
+    diag_frames: int = 40                 # defeat.diagnose: evenly spaced frames t (each with t+1) per condition
+    diag_size: tuple[int, ...] = ()       # its network size; (): the checkpoint's trained size
+    pair_frontends: str = "defeat,sift,orb"  # slam.pair_check front ends on the RobotCar day/night pairs
     profile_repeats: int = 5
     profile_warmup: int = 2
     profile_batch: int = 8                # frames per network call, as slam.run's frontend.chunk
-    seed: int = 0
+    seed: int = 0                         # the synthetic town's seed (7: the held-out town no model trains on)
+    ablation_slam: bool = True            # ablation: also the night SLAM run with each model's depth
     slam_seeds: tuple[int, ...] = (0, 1, 2)  # multisession: RANSAC seeds (one day, night, night+day run each)
 
     @classmethod
@@ -49,7 +53,7 @@ class BenchConfig:
         if not quick:
             return cls()
         return cls(quick=True, synth_frames=40, kitti_frames=40, long_frames=130, long_probes=(20, 110),
-                   feature_pairs=4, feature_points=800, profile_repeats=3, profile_warmup=1)
+                   feature_pairs=4, feature_points=800, diag_frames=12, profile_repeats=3, profile_warmup=1)
 
 
     def with_overrides(self, items: list[str]) -> "BenchConfig":
@@ -323,6 +327,8 @@ def section_ablation(ctx: BenchContext) -> dict:
                 return evaluate_depth_folders(pred / "depth16", folder / "depth", median_scaling=True, crop=None,
                                               min_depth=1e-3, max_depth=80.0)
             res["depth"].setdefault(model, {})[cond] = guarded(depth_cell)
+        if not ctx.cfg.ablation_slam:
+            continue
         # Both checkpoints drive the same ORB front end with their learned depth: only the model differs.
         res["ate_night"][model] = guarded(lambda nofeat=nofeat, model=model: _accuracy_entry(slam_run(
             ctx, str(ctx.synthetic("night")), "orb", ctx.work / "ablation" / f"slam_{model}_night",

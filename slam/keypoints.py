@@ -143,7 +143,7 @@ def sample_descriptors(dense: np.ndarray | torch.Tensor, kp: np.ndarray,
     """Bilinear descriptors of a (n, h, w) map at (M, 2) sub-pixel positions, re-normalised.
 
     Uses grid_sample(align_corners=False, padding_mode="border") with x = (2u + 1) / W - 1
-    (DESIGN.md pixel convention), where (H, W) = ``size`` is the frame the keypoints are given in
+    (docs/architecture.md pixel convention), where (H, W) = ``size`` is the frame the keypoints are given in
     (default: the map's own). Keypoints found on a full-resolution image thus take their
     descriptors from a coarser network map without a resampling step.
 

@@ -1,7 +1,7 @@
 """Plain data passed between the SLAM front end, back end, place recognition and mapping.
 
 Everything is at the *working resolution* (h, w) the front end runs at; poses are
-float64 4x4 ``T_a_b`` (DESIGN.md).
+float64 4x4 ``T_a_b`` (docs/architecture.md).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The package layering of DESIGN.md: defeat knows nothing of slam; eval imports neither."""
+"""The package layering of docs/architecture.md: defeat knows nothing of slam; eval imports neither."""
 from __future__ import annotations
 
 import ast

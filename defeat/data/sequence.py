@@ -2,7 +2,7 @@
 
 Every reader (synthetic world, KITTI odometry, KITTI raw, RobotCar) returns a
 :class:`Sequence`; training and SLAM consume nothing else. Conventions follow
-DESIGN.md: poses are float64 ``T_world_cam`` of the camera whose images these
+docs/architecture.md: poses are float64 ``T_world_cam`` of the camera whose images these
 are, in the OpenCV camera frame; ``K`` is in pixels of the full-resolution image.
 """
 from __future__ import annotations

@@ -40,7 +40,7 @@ from ..geometry import bilinear_sample, correspondence_map, disp_to_depth, pixel
 from .contrastive import pixelwise_contrastive
 from .masking import automask, min_reprojection
 from .mining import mine_negatives, sample_positives
-from .photometric import psi
+from .photometric import warp_error
 from .smoothness import edge_aware_smoothness
 
 SUPPORT = (-1, 1)
@@ -67,6 +67,11 @@ class LossConfig:
     max_depth: float = 100.0
     local_radius: tuple[float, float] = (3.0, 25.0)
     global_min_dist: float = 25.0
+    feat_warp_warmup: int = 0
+    known_warp_weight: float = 0.0
+    known_warp_night_prob: float = 0.75
+    known_warp_max_shift: float = 0.25
+    compile: bool = False
 
 
 def _check_inputs(images, disps, poses, K, feats, cfg) -> None:
@@ -97,12 +102,24 @@ def _select(errors: torch.Tensor, index: torch.Tensor | None) -> torch.Tensor:
     return errors.mean(dim=1, keepdim=True) if index is None else errors.gather(1, index)
 
 
+def _support_errors(target: torch.Tensor, support: dict[int, torch.Tensor], corr: dict, alpha: float,
+                    compiled: bool = False) -> torch.Tensor:
+    """(B, C, H, W) target, support maps warped by ``corr`` -> (B, len(SUPPORT), H, W) Psi errors.
+
+    Both support frames go through one batched warp and one Psi call (fewer, larger kernels).
+    """
+    B = target.shape[0]
+    pix = torch.cat([corr[k][0] for k in SUPPORT])
+    warped = bilinear_sample(torch.cat([support[k] for k in SUPPORT]), pix)
+    err = warp_error(target.repeat(len(SUPPORT), 1, 1, 1), warped, alpha, compiled)   # (len(SUPPORT) * B, 1, H, W)
+    return err.view(len(SUPPORT), B, *err.shape[-2:]).transpose(0, 1)
+
+
 def _warp_scale(images, disp, poses, K, cfg, identity, generator):
     """Photometric error of one scale (disparity already at full resolution)."""
     _, depth = disp_to_depth(disp, cfg.min_depth, cfg.max_depth)
     corr = {k: correspondence_map(depth, poses[k], K) for k in SUPPORT}
-    errors = torch.cat([psi(images[0], bilinear_sample(images[k], corr[k][0]), cfg.alpha)
-                        for k in SUPPORT], dim=1)
+    errors = _support_errors(images[0], images, corr, cfg.alpha, cfg.compile)
     index = min_reprojection(errors)[1] if cfg.min_reprojection else None
     reproj = _select(errors, index)
     if identity is None:
@@ -137,7 +154,8 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
 def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
                      poses: dict[int, torch.Tensor], K: torch.Tensor,
                      feats: dict[int, torch.Tensor] | None, cfg: LossConfig,
-                     generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                     generator: torch.Generator | None = None,
+                     feat_warp_scale: float = 1.0) -> dict[str, torch.Tensor]:
     """Total DeFeat-Net loss for one batch (see the module docstring for the fine print).
 
     Args:
@@ -149,6 +167,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         cfg: weights and switches.
         generator: randomness for tie-breaking noise, positive subsampling and negative mining
             (torch's global RNG when None).
+        feat_warp_scale: multiplies ``feat_warp_weight`` (the trainer's warm-up: 0 until FeatNet has
+            learned something worth warping; the reported "feat_warp" stays unweighted).
     Returns:
         "loss" (weighted total), "photo", "smooth" (lambda applied), "feat_warp", "contrastive"
         (unweighted; zeros when features are off) and "automask_frac"; all scalars.
@@ -158,7 +178,9 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     H, W = target.shape[-2:]
     identity = None
     if cfg.automask:
-        identity = torch.cat([psi(target, images[k], cfg.alpha) for k in SUPPORT], dim=1)
+        n = len(SUPPORT)
+        identity = warp_error(target.repeat(n, 1, 1, 1), torch.cat([images[k] for k in SUPPORT]), cfg.alpha, cfg.compile)
+        identity = identity.view(n, target.shape[0], H, W).transpose(0, 1)
 
     photo, smooth = [], []
     for s in range(cfg.num_scales):
@@ -176,12 +198,11 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     zero = out["photo"].new_zeros(())
     out["feat_warp"], out["contrastive"] = zero, zero
     if cfg.use_features:
-        ferrs = torch.cat([psi(feats[0], bilinear_sample(feats[k], corr0[k][0]), cfg.alpha)
-                           for k in SUPPORT], dim=1)
+        ferrs = _support_errors(feats[0], feats, corr0, cfg.alpha, cfg.compile)
         ferr = _select(ferrs, index0)
         out["feat_warp"] = (ferr * mask0).sum() / ferr.numel()
         out["contrastive"] = _contrastive(feats, corr0, index0, mask0, cfg, generator)
     out["loss"] = (cfg.photo_weight * out["photo"] + out["smooth"]
-                   + cfg.feat_warp_weight * out["feat_warp"] + cfg.contrastive_weight * out["contrastive"])
+                   + feat_warp_scale * cfg.feat_warp_weight * out["feat_warp"] + cfg.contrastive_weight * out["contrastive"])
     out["automask_frac"] = mask0.float().mean().detach()
     return out

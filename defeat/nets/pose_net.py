@@ -48,7 +48,7 @@ class PoseNet(nn.Module):
         """Images (B, 3, H, W) in [0, 1] (H, W multiples of 32) -> (axisangle (B, 3), translation (B, 3)).
 
         The pair is read as T_b_a: the transform mapping points in camera a's frame into camera b's frame
-        (PoseNet(I_t, I_{t+k}) -> T_{t+k}_t, DESIGN.md). The network learns whatever the loss makes of its
+        (PoseNet(I_t, I_{t+k}) -> T_{t+k}_t, docs/architecture.md). The network learns whatever the loss makes of its
         output; this order is the contract that the geometry and loss code rely on.
         """
         check_image(img_a, "PoseNet img_a", multiple=32, min_size=32)

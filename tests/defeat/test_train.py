@@ -137,3 +137,44 @@ def test_torchrun_two_cpu_processes(tmp_path, data_root):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert _state(out / "checkpoints" / "last.pt")["step"] == 2
     assert json.loads((out / "run.json").read_text())["world_size"] == 2
+
+
+def test_packed_state_travels_and_resumes(straight_run, tmp_path, data_root):
+    """pack -> unpack into a fresh folder -> --resume continues the run, within bfloat16 of the moments."""
+    from defeat.train_state import main as state_main
+
+    mid = tmp_path / "mid"
+    assert main(_args(mid, data_root, 2, "loss.known_warp_weight=0.25")) == 0
+    packed = tmp_path / "state.pt"
+    assert state_main(["pack", "--run", str(mid), "--out", str(packed)]) == 0
+    ck = _state(packed)
+    moments = [s["exp_avg"] for s in ck["optimizer"]["state"].values()]
+    assert moments and all(m.dtype == torch.bfloat16 for m in moments)
+    assert ck["model"].keys() == _state(mid / "checkpoints" / "last.pt")["model"].keys()
+    assert "metrics.jsonl" in ck["extra"]["packed_files"]
+
+    moved = tmp_path / "moved"
+    assert state_main(["unpack", "--state", str(packed), "--run", str(moved)]) == 0
+    assert (moved / "metrics.jsonl").read_text() == (mid / "metrics.jsonl").read_text()
+    restored = _state(moved / "checkpoints" / "last.pt")
+    for k, v in _state(mid / "checkpoints" / "last.pt")["model"].items():
+        assert torch.equal(v, restored["model"][k]), k   # weights travel exactly
+    sa, sb = _state(mid / "checkpoints" / "last.pt")["optimizer"]["state"], restored["optimizer"]["state"]
+    for k in sa:
+        for name in ("exp_avg", "exp_avg_sq"):
+            x, y = sa[k][name], sb[k][name]
+            assert y.dtype == torch.float32
+            assert torch.allclose(x, y, rtol=2 ** -8, atol=0), (k, name)   # bfloat16 rounding, nothing more
+        assert torch.equal(sa[k]["step"], sb[k]["step"])
+    assert main(_args(moved, data_root, 4, "loss.known_warp_weight=0.25") + ["--resume"]) == 0
+    assert main(_args(mid, data_root, 4, "loss.known_warp_weight=0.25") + ["--resume"]) == 0
+    assert _state(moved / "checkpoints" / "last.pt")["step"] == 4
+    ra = [json.loads(l) for l in (mid / "metrics.jsonl").read_text().splitlines()]
+    rb = [json.loads(l) for l in (moved / "metrics.jsonl").read_text().splitlines()]
+    assert ra[2]["loss"] == rb[2]["loss"]          # step 3 runs on the exact weights of step 2
+    assert ra[3]["loss"] == pytest.approx(rb[3]["loss"], rel=5e-2)   # near, not equal: Adam amplifies rounding
+    # Unpacking never rolls back a run folder that is further along.
+    assert state_main(["unpack", "--state", str(packed), "--run", str(mid)]) == 0
+    assert _state(mid / "checkpoints" / "last.pt")["step"] == 4
+    rows = [json.loads(l) for l in (moved / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and all("known_warp" in r for r in rows)

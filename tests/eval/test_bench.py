@@ -201,7 +201,8 @@ def test_features_section_end_to_end(tmp_path, capsys):
     out = tmp_path / "bench"
     rc = main(["--sections", "features", "--checkpoint", str(ck), "--out", str(out), "--data-cache",
                str(tmp_path / "cache"), "--set", "synth_frames=6", "--set", "synth_size=96x320",
-               "--set", "feature_pairs=2", "--set", "feature_points=300", "--set", "feature_negatives=8"])
+               "--set", "feature_pairs=2", "--set", "feature_points=300", "--set", "feature_negatives=8",
+               "--set", "diag_frames=2", "--set", "pair_frontends=defeat"])
     assert rc == 0
     rec = json.loads((out / "bench.json").read_text())
     assert "error" not in rec["sections"]["features"], rec["sections"]["features"]
@@ -214,8 +215,45 @@ def test_features_section_end_to_end(tmp_path, capsys):
             assert 0.0 <= feats[kind][m]["auc_global"] <= 1.0 and feats[kind][m]["points"] > 0
     md = (out / "bench.md").read_text()
     assert "| features | day-night, featnet | AUC global |" in md
+    for cond in ("day", "night"):  # defeat.diagnose on the bench's renders, at the checkpoint's size
+        d = feats["diagnostics"][cond]
+        assert "error" not in d, d
+        assert 0.0 <= d["positional_share"] <= 1.0 and d["size"] == [64, 192] and d["pairs"] == 2
+        assert f"| features | synthetic_{cond}, featnet | true match beats same pixel |" in md
+    assert "| features | synthetic_day, featnet | L_F argmin translation scale |" in md
+    pairs = feats["day_night_pairs"]["defeat"]  # slam.pair_check on the real RobotCar pairs
+    assert "error" not in pairs, pairs
+    assert [p["pair"] for p in pairs["pairs"]] == [0, 1]
+    assert "| features | RobotCar day/night pair 1, featnet | same / other place inliers |" in md
+    assert {r["module"] for r in rec["runs"]} >= {"defeat.diagnose", "slam.pair_check"}
     assert "features" in capsys.readouterr().out
     assert any(p.name.startswith("predict_") for p in (out / "logs").iterdir())
+
+
+def test_feature_diagnostic_and_pair_rows():
+    diag = {"positional_share": 0.97, "true_match_rate": 0.3, "true_match_points": 1000, "min_flow_px": 5.0,
+            "feat_warp_argmin_scale": 0.25, "photo_warp_argmin_scale": 1.0, "frames": list(range(12)),
+            "size": [96, 320]}
+    pair = {"pair": 0, "same_place": {"matches": 40, "inliers": 30}, "other_place": {"matches": 50, "inliers": 10},
+            "inlier_ratio": 3.0}
+    s = {"error": "StepError: defeat.predict exited 1", "diagnostics": {"day": diag, "night": {"error": "boom"}},
+         "day_night_pairs": {"defeat": {"pairs": [pair], "working_size": [192, 640]}, "sift": {"error": "bang"}}}
+    rows = build_rows({"features": s})
+    assert "defeat.predict exited" in _rows_by(rows, "features", "SAND", "AUC global")["note"]  # SAND failed alone
+    day = "synthetic_day, featnet"
+    assert _rows_by(rows, "features", day, "positional share of descriptor variance")["value"] == 0.97
+    assert "12 frames at 96x320" in _rows_by(rows, "features", day, "positional share of descriptor variance")["note"]
+    assert _rows_by(rows, "features", day, "true match beats same pixel")["value"] == 0.3
+    got = _rows_by(rows, "features", day, "L_F argmin translation scale")
+    assert got["value"] == 0.25 and "L_P (RGB control) argmin 1.0" in got["note"]
+    night = [r for r in rows if r["case"] == "synthetic_night, featnet"]
+    assert len(night) == 1 and night[0]["value"] is None and "boom" in night[0]["note"]
+    case = "RobotCar day/night pair 0, featnet"
+    assert _rows_by(rows, "features", case, "F inliers, same place")["value"] == 30
+    assert "40 matches at 192x640" in _rows_by(rows, "features", case, "F inliers, same place")["note"]
+    assert _rows_by(rows, "features", case, "F inliers, other place")["value"] == 10
+    assert _rows_by(rows, "features", case, "same / other place inliers")["value"] == 3.0
+    assert "bang" in _rows_by(rows, "features", "RobotCar day/night pairs, sift", "F inliers, same place")["note"]
 
 
 def test_multisession_rows_and_ratio():

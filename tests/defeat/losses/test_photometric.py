@@ -35,3 +35,29 @@ def test_psi_gradcheck():
     a = torch.rand(1, 2, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
     b = torch.rand(1, 2, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(psi, (a, b))
+
+
+def test_compiled_warp_error_matches_eager():
+    from defeat.losses.photometric import psi, warp_error
+
+    g = torch.Generator().manual_seed(3)
+    a, b = torch.rand(2, 3, 16, 24, generator=g), torch.rand(2, 3, 16, 24, generator=g)
+    assert torch.allclose(warp_error(a, b, 0.85, compiled=True), psi(a, b, 0.85), atol=1e-6)
+    assert torch.equal(warp_error(a, b, 0.85, compiled=False), psi(a, b, 0.85))
+
+
+def test_warp_error_falls_back_to_eager_when_compilation_fails(monkeypatch):
+    import pytest
+
+    from defeat.losses import photometric
+
+    def broken():
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(photometric, "_compiled_psi", broken)
+    monkeypatch.setattr(photometric, "_eager_only", False)
+    a, b = torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8)
+    with pytest.warns(RuntimeWarning, match="no compiler here"):
+        out = photometric.warp_error(a, b, 0.85, compiled=True)
+    assert torch.equal(out, photometric.psi(a, b, 0.85))
+    assert photometric._eager_only   # later calls go straight to eager

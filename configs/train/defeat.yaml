@@ -1,0 +1,37 @@
+# The shipped self-supervised DeFeat-Net (defeat/assets/defeat.pt): three synthetic towns (seeds 2-4) by day
+# and by night; the evaluation town (synthetic_*_holdout, seed 7) and the demo town (seed 0) are never
+# trained on, and nothing reads the renderer's depth or poses. Sized for 2 CPU cores (96x320, quarter-width
+# encoders). From scratch:
+#   python -m defeat.train --config configs/train/defeat.yaml --out runs/defeat
+# Continuing the committed run state (see docs/training.md):
+#   python -m defeat.train_state unpack --state train_state/defeat.pt --run runs/defeat
+#   python -m defeat.train --config configs/train/defeat.yaml --out runs/defeat --resume
+seed: 0
+data:
+  sequences: [synthetic_day_town2, synthetic_night_town2, synthetic_day_town3, synthetic_night_town3,
+              synthetic_day_town4, synthetic_night_town4]
+  size: [96, 320]
+  frame_gap: 1
+model:
+  num_layers: 18
+  width: 16
+  feat_width: 16
+  feat_dims: 16
+  feat_blocks: [1, 4, 1, 1]
+loss:
+  max_positives: 4000
+  # The official code's normalisation of the feature terms (added inside its 4-scale loop, then divided by 4).
+  feat_warp_weight: 0.25
+  contrastive_weight: 0.25
+  # Features must describe appearance before their warp error may steer depth and pose.
+  feat_warp_warmup: 1500
+  known_warp_weight: 0.25
+  compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
+train:
+  batch_size: 4
+  lr: 2.0e-4
+  lr_decay_steps: 30000
+  lr_decay: 0.1
+  max_steps: 40000
+  ckpt_every: 200
+  log_every: 10

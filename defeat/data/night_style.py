@@ -1,0 +1,109 @@
+"""Night-style photometric change of a frame: the appearance gap FeatNet must bridge, drawn at random.
+
+Used to make the second view of a known-warp pair (:mod:`defeat.losses.known_warp`): the same
+frame, geometrically warped by a known transform and rendered as if by night, so the descriptor
+learns that a place keeps its code when exposure, gamma, colour cast, headlight fall-off, glare,
+blur and sensor noise change. Everything is drawn from the caller's generator, so a step of a
+training run is a pure function of (seed, step).
+
+Order of operations follows the image formation: scene radiance is scaled by the lighting
+(exposure, fall-off, colour cast), glare is added in the optics, the lens blurs, the sensor adds
+shot noise (variance proportional to the signal) and read noise, and the camera applies its tone
+curve (gamma) last.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class NightStyle:
+    """Ranges of the random photometric change (uniform unless stated)."""
+
+    prob: float = 0.75                       # chance a sample is darkened; otherwise only jitter + noise
+    gain: tuple[float, float] = (0.2, 0.9)  # exposure factor, log-uniform
+    gamma: tuple[float, float] = (0.8, 1.5)  # output = input ** gamma after the lighting
+    tint: float = 0.2                        # per-channel colour cast in [1 - tint, 1 + tint]
+    falloff_floor: tuple[float, float] = (0.3, 0.8)  # darkest share of light far from the headlights
+    glare_max: int = 3                       # up to this many glare blobs
+    glare_amp: tuple[float, float] = (0.2, 0.6)
+    blur_sigma: tuple[float, float] = (0.0, 1.2)   # px
+    shot_noise: tuple[float, float] = (0.0, 0.02)  # variance per unit signal
+    read_noise: tuple[float, float] = (0.0, 0.03)  # std
+
+
+def _u(g: torch.Generator, shape: tuple[int, ...], lo: float, hi: float) -> torch.Tensor:
+    return lo + (hi - lo) * torch.rand(shape, generator=g)
+
+
+def _falloff(B: int, H: int, W: int, g: torch.Generator, floor: tuple[float, float]) -> torch.Tensor:
+    """(B, 1, H, W) headlight pattern: bright ellipse low in the image, fading to a floor."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    u0 = W * _u(g, (B, 1, 1), 0.3, 0.7)
+    v0 = H * _u(g, (B, 1, 1), 0.6, 1.1)
+    su = W * _u(g, (B, 1, 1), 0.25, 0.8)
+    sv = H * _u(g, (B, 1, 1), 0.3, 0.9)
+    a = _u(g, (B, 1, 1), *floor)
+    lobe = torch.exp(-((u - u0) / su) ** 2 - ((v - v0) / sv) ** 2)
+    return (a + (1 - a) * lobe)[:, None]
+
+
+def _glare(B: int, H: int, W: int, g: torch.Generator, n_max: int, amp: tuple[float, float]) -> torch.Tensor:
+    """(B, 1, H, W) sum of up to ``n_max`` Gaussian glare blobs (street lamps, oncoming lights)."""
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    count = torch.randint(0, n_max + 1, (B, 1, 1, 1), generator=g)
+    uc, vc = W * torch.rand((B, n_max, 1, 1), generator=g), H * _u(g, (B, n_max, 1, 1), 0.0, 0.6)
+    r = W * _u(g, (B, n_max, 1, 1), 0.005, 0.03)
+    a = _u(g, (B, n_max, 1, 1), *amp)
+    blobs = a * torch.exp(-((u - uc) ** 2 + (v - vc) ** 2) / (2 * r ** 2))
+    on = (torch.arange(n_max).view(1, n_max, 1, 1) < count).float()
+    return (blobs * on).sum(dim=1, keepdim=True)
+
+
+def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torch.Tensor:
+    """Per-sample separable Gaussian blur of (B, C, H, W) with sigma (B,) px (0: unchanged).
+
+    A grouped convolution gives every (sample, channel) its own kernel in one call.
+    """
+    B, C, H, W = x.shape
+    t = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
+    s = sigma.to(x).clamp(min=1e-3).view(B, 1)
+    k = torch.exp(-0.5 * (t / s) ** 2)
+    k = k / k.sum(dim=1, keepdim=True)
+    k = k.repeat_interleave(C, dim=0)                       # (B*C, 2r+1)
+    y = F.pad(x.reshape(1, B * C, H, W), (radius, radius, radius, radius), mode="replicate")
+    y = F.conv2d(y, k.view(B * C, 1, 1, -1), groups=B * C)
+    y = F.conv2d(y, k.view(B * C, 1, -1, 1), groups=B * C)
+    return y.view(B, C, H, W)
+
+
+def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = NightStyle()) -> torch.Tensor:
+    """Random night-style version of each image.
+
+    Args:
+        images: (B, 3, H, W) in [0, 1] (CPU or GPU; the draws are made on the CPU generator).
+        g: CPU generator for every random choice.
+        cfg: the ranges.
+    Returns:
+        (B, 3, H, W) in [0, 1].
+    """
+    B, _, H, W = images.shape
+    dev = images.device
+    dark = (torch.rand((B, 1, 1, 1), generator=g) < cfg.prob).float()
+    lo, hi = torch.log(torch.tensor(cfg.gain[0])), torch.log(torch.tensor(cfg.gain[1]))
+    gain = torch.exp(_u(g, (B, 1, 1, 1), float(lo), float(hi)))
+    tint = _u(g, (B, 3, 1, 1), 1 - cfg.tint, 1 + cfg.tint)
+    light = gain * tint * _falloff(B, H, W, g, cfg.falloff_floor)
+    light = dark * light + (1 - dark) * _u(g, (B, 1, 1, 1), 0.7, 1.2)   # day-like samples: exposure jitter only
+    glare = dark * _glare(B, H, W, g, cfg.glare_max, cfg.glare_amp)
+    x = images * light.to(dev) + glare.to(dev)
+    x = gaussian_blur(x.clamp(0, 1), _u(g, (B,), *cfg.blur_sigma))
+    shot = _u(g, (B, 1, 1, 1), *cfg.shot_noise).to(dev)
+    read = _u(g, (B, 1, 1, 1), *cfg.read_noise).to(dev)
+    noise = torch.randn(x.shape, generator=g).to(dev)
+    x = x + noise * torch.sqrt(shot * x + read ** 2)
+    gamma = _u(g, (B, 1, 1, 1), *cfg.gamma).to(dev)
+    return x.clamp(1e-6, 1).pow(gamma).clamp(0, 1)

@@ -1,0 +1,272 @@
+"""Has FeatNet learned appearance, or a code of pixel position? Diagnostics of one checkpoint.
+
+    python -m defeat.diagnose --checkpoint C --sequence NAME [--data-root D] [--frames N] [--size HxW]
+                              [--device auto] --out FILE.json
+
+On a sequence with ground-truth depth and poses (the synthetic towns: ``synthetic_day``,
+``synthetic_night`` or a rendered folder), FeatNet runs on N evenly spaced frames t and on
+each t+1, at the checkpoint's trained size (or ``--size``; K is scaled with the frames).
+Writes FILE.json with:
+
+- ``positional_share``: fraction of the descriptor variance of the N frames that pixel position
+  explains (near 1: a positional code);
+- ``true_match_rate``: over ground-truth matches t -> t+1 (rendered depth and poses, occlusion
+  check) that moved more than 5 px at the network size, how often the true match is closer in
+  descriptor space than the same pixel of frame t+1;
+- ``feat_warp_curve``: the feature-warp loss L_F (paper eq. 13, Psi of ``losses.photometric``)
+  between frame t's features and frame t+1's warped by the ground-truth depth and the pose
+  T_{t+1}_t with its translation times s, for each s of ``warp_scales``, and its argmin
+  (a model that learned appearance: near 1; a positional code: 0); ``photo_warp_curve``, the
+  same on the RGB images, is the control (its minimum must be at 1 for any model);
+- the checkpoint, its config and the package version.
+
+`eval.feature_diagnostics` holds the bench's reference implementation of the two scores; this
+module computes them again because ``defeat`` never imports ``eval``.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from . import __version__
+from .checkpoint import CheckpointError
+from .config import ConfigError
+from .data.errors import DatasetError
+from .data.registry import open_sequence
+from .data.sequence import Sequence, scale_intrinsics
+from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth
+from .losses.photometric import psi
+from .predict import DeFeatPredictor
+
+WARP_SCALES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
+MIN_FLOW_PX = 5.0        # at the network size: below it the same pixel nearly is the true match
+OCCLUSION_TOL = 0.05     # relative depth agreement of a match with frame t+1's depth (as eval.features)
+BATCH = 8
+
+
+# -- the two scores ----------------------------------------------------------------------------
+def positional_share(desc: np.ndarray) -> float:
+    """Between-pixel over total variance of descriptor maps ``desc`` (N, n, H, W), in [0, 1].
+
+    ``N * sum_p ||mean_t F_t(p) - mu||^2 / sum_{t,p} ||F_t(p) - mu||^2``, mu the global mean
+    descriptor; 0 when every descriptor is the same.
+    """
+    F = np.asarray(desc, dtype=np.float64)
+    if F.ndim != 4 or F.shape[0] < 2:
+        raise ValueError(f"need descriptor maps (N, n, H, W) of N >= 2 frames, got {F.shape}")
+    centred = F - F.mean(axis=(0, 2, 3), keepdims=True)
+    total = float(np.einsum("tchw,tchw->", centred, centred))
+    if total <= 0.0:
+        return 0.0
+    per_pixel = centred.mean(axis=0)
+    return F.shape[0] * float(np.einsum("chw,chw->", per_pixel, per_pixel)) / total
+
+
+def gt_matches(depth_a: torch.Tensor, depth_b: torch.Tensor, K: torch.Tensor, T_b_a: torch.Tensor,
+               occlusion_tol: float = OCCLUSION_TOL) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground-truth matches of every pixel of frame a with depth, seen unoccluded in frame b.
+
+    Args:
+        depth_a, depth_b: (H, W) metres, 0 = no measurement.
+        K: (3, 3) intrinsics at (H, W).
+        T_b_a: (4, 4) maps camera a into camera b.
+    Returns:
+        src, dst: (P, 2) float64 pixel coordinates (u, v) in a and b. Kept: inside b, in front of it,
+        and |z_b - depth_b[nearest pixel]| <= occlusion_tol * depth_b (nearest, not bilinear: an
+        interpolated depth across an edge would invent a surface).
+    """
+    H, W = depth_a.shape
+    pix, z, valid = correspondence_map_with_depth(depth_a.double()[None, None], T_b_a.double()[None],
+                                                  K.double()[None])
+    pix, z, valid = pix[0].reshape(-1, 2), z.reshape(-1), valid.reshape(-1) & (depth_a.reshape(-1) > 0)
+    ui = pix[:, 0].round().clamp(0, W - 1).long()
+    vi = pix[:, 1].round().clamp(0, H - 1).long()
+    d_b = depth_b.double()[vi, ui]
+    keep = valid & (d_b > 0) & ((z - d_b).abs() <= occlusion_tol * d_b)
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    src = torch.stack([u.reshape(-1), v.reshape(-1)], 1)
+    return src[keep], pix[keep]
+
+
+def _sample(f: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Bilinear descriptors (P, n) of a map ``f`` (n, H, W) at ``pts`` (P, 2) (u, v), border padding."""
+    return bilinear_sample(f[None], pts[None, None].to(f.dtype))[0, :, 0].T
+
+
+def true_match_counts(f_a: torch.Tensor, f_b: torch.Tensor, src: torch.Tensor, dst: torch.Tensor,
+                      min_flow: float = MIN_FLOW_PX) -> tuple[int, int]:
+    """(wins, considered): matches with ``|dst - src| > min_flow`` px where ``||f_a(src) - f_b(dst)||``
+    is strictly below ``||f_a(src) - f_b(src)||``. f_a, f_b: (n, H, W); src, dst: (P, 2) (u, v)."""
+    moved = (dst - src).norm(dim=1) > min_flow
+    src, dst = src[moved], dst[moved]
+    if len(src) == 0:
+        return 0, 0
+    d_a = _sample(f_a, src)
+    wins = (d_a - _sample(f_b, dst)).norm(dim=1) < (d_a - _sample(f_b, src)).norm(dim=1)
+    return int(wins.sum()), int(len(src))
+
+
+# -- the warp curves ---------------------------------------------------------------------------
+def scaled_translation(T: torch.Tensor, scales: tuple[float, ...]) -> torch.Tensor:
+    """(S, 4, 4) copies of the transform ``T`` (4, 4) with its translation times each scale."""
+    out = T.expand(len(scales), 4, 4).clone()
+    out[:, :3, 3] *= torch.tensor(scales, dtype=T.dtype)[:, None]
+    return out
+
+
+def warp_errors(target: torch.Tensor, support: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
+                T_s_t: torch.Tensor, scales: tuple[float, ...], alpha: float) -> tuple[torch.Tensor, int]:
+    """Summed Psi of ``target`` against ``support`` warped into it, one sum per translation scale.
+
+    Args:
+        target, support: (C, H, W) feature maps or images of frames t and t+1.
+        depth: (H, W) ground-truth depth of frame t (0: none); K: (3, 3) at (H, W).
+        T_s_t: (4, 4) maps camera t into camera t+1.
+    Returns:
+        (S,) sums of the per-pixel error and the pixel count they cover: pixels with depth whose
+        correspondence lies inside frame t+1 at *every* scale, so the curve compares one pixel set.
+    """
+    S = len(scales)
+    d = depth.to(target.dtype)[None, None].expand(S, 1, *depth.shape)
+    Ts = scaled_translation(T_s_t.double(), scales).to(target.dtype)
+    pix, valid = correspondence_map(d, Ts, K.to(target.dtype)[None].expand(S, 3, 3))
+    warped = bilinear_sample(support[None].expand(S, *support.shape), pix)
+    err = psi(target[None].expand(S, *target.shape), warped, alpha)  # (S, 1, H, W)
+    mask = valid.all(dim=0, keepdim=True) & (depth > 0)[None, None]
+    return (err * mask).sum(dim=(1, 2, 3)), int(mask.sum())
+
+
+# -- frames and the run ------------------------------------------------------------------------
+def choose_frames(n_seq: int, n: int) -> np.ndarray:
+    """``n`` evenly spaced frame indices t with t+1 inside a sequence of ``n_seq`` frames."""
+    if n_seq < 3 or n < 2:
+        raise ValueError(f"need a sequence of at least 3 frames and --frames >= 2 (got {n_seq} frames, --frames {n})")
+    return np.unique(np.linspace(0, n_seq - 2, n).round().astype(int))
+
+
+def load_frames(seq: Sequence, idx: list[int], size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Images (B, 3, h, w) float32 in [0, 1] (area-resized, as defeat.predict does) and ground-truth
+    depth (B, h, w) float32 metres (nearest-resized: no depths blended across an edge)."""
+    imgs, depths = [], []
+    for i in idx:
+        img, depth = seq.image(i), seq.depth(i)
+        imgs.append(cv2.resize(img, size[::-1], interpolation=cv2.INTER_AREA) if img.shape[:2] != size else img)
+        depths.append(cv2.resize(depth, size[::-1], interpolation=cv2.INTER_NEAREST_EXACT)
+                      if depth.shape != size else depth)
+    return torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous(), torch.from_numpy(np.stack(depths))
+
+
+def _features(pred: DeFeatPredictor, images: torch.Tensor) -> torch.Tensor:
+    return torch.cat([pred.features(images[i:i + BATCH]) for i in range(0, len(images), BATCH)]).float()
+
+
+def pair_sums(feats: torch.Tensor, images: torch.Tensor, depths: torch.Tensor, K: torch.Tensor,
+              T_b_a: torch.Tensor, alpha: float) -> dict:
+    """The poolable sums of one frame pair a = t, b = t+1 (``feats`` (2, n, h, w), ``images`` (2, 3, h, w),
+    ``depths`` (2, h, w), K (3, 3), T_b_a (4, 4)): true-match wins and count, warp-error sums and pixels."""
+    src, dst = gt_matches(depths[0], depths[1], K, T_b_a)
+    wins, considered = true_match_counts(feats[0], feats[1], src, dst)
+    f_err, pixels = warp_errors(feats[0], feats[1], depths[0], K, T_b_a, WARP_SCALES, alpha)
+    p_err, _ = warp_errors(images[0], images[1], depths[0], K, T_b_a, WARP_SCALES, alpha)
+    return {"wins": wins, "considered": considered, "feat": f_err.double(), "photo": p_err.double(), "pixels": pixels}
+
+
+def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[int, int]) -> dict:
+    """All diagnostics of ``pred`` on ``seq`` at network size ``size`` (h, w) (see the module docstring).
+
+    Counts and error sums are pooled over the pairs (every match and pixel weighs the same).
+    """
+    if seq.poses is None or seq.depth_loader is None:
+        raise DatasetError(seq.root, f"sequence {seq.name!r} has no ground-truth depth and poses",
+                           "use a synthetic sequence (synthetic_day, synthetic_night or a rendered folder)")
+    ts = choose_frames(len(seq), n_frames).tolist()
+    idx = sorted(set(ts) | {t + 1 for t in ts})
+    pos = {i: k for k, i in enumerate(idx)}
+    images, depths = load_frames(seq, idx, size)
+    feats = _features(pred, images)
+    K = torch.from_numpy(scale_intrinsics(seq.K, seq.size, size))
+    alpha = float(pred.cfg["loss"]["alpha"])
+    sums = []
+    for t in ts:
+        ab = [pos[t], pos[t + 1]]
+        T_b_a = torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
+        sums.append(pair_sums(feats[ab], images[ab], depths[ab], K, T_b_a, alpha))
+    total = {k: sum(s[k] for s in sums) for k in sums[0]}
+    f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
+    p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
+    n = total["considered"]
+    return {"positional_share": positional_share(feats[[pos[t] for t in ts]].numpy()),
+            "true_match_rate": total["wins"] / n if n else None, "true_match_points": n,
+            "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
+            "feat_warp_argmin_scale": WARP_SCALES[int(np.argmin(f_curve))],
+            "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
+            "warp_pixels": total["pixels"], "frames": ts, "pairs": len(ts), "size": list(size),
+            "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha}
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 96x320, got {text!r}") from None
+    return h, w
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Load, diagnose and write ``args.out``; returns the record."""
+    pred = DeFeatPredictor.from_checkpoint(args.checkpoint, args.device)
+    if not pred.has_features:
+        raise CheckpointError(f"{args.checkpoint}: the checkpoint has no FeatNet (model.use_features: false)")
+    size = tuple(args.size or pred.trained_size)
+    pred.set_input_size(size)
+    seq = open_sequence(args.sequence, args.data_root)
+    record = diagnose(pred, seq, args.frames, size)
+    record.update(sequence=str(args.sequence), sequence_root=str(seq.root), condition=seq.condition,
+                  checkpoint=str(Path(args.checkpoint).resolve()), checkpoint_sha256=_sha256(args.checkpoint),
+                  trained_size=list(pred.trained_size), version=__version__, config=pred.cfg)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(record, indent=2))
+    return record
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m defeat.diagnose", description=__doc__.split("\n")[0])
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--sequence", required=True, help="a sequence with ground-truth depth and poses "
+                                                     "(synthetic_day, synthetic_night, or a rendered folder)")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--frames", type=int, default=20, help="evenly spaced frames t (each paired with t+1)")
+    p.add_argument("--size", type=_size, default=None, help="network input HxW (default: the trained size)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--out", required=True, help="JSON file to write")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        r = run(args)
+    except (CheckpointError, ConfigError, DatasetError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    tmr = "n/a" if r["true_match_rate"] is None else f"{r['true_match_rate']:.3f}"
+    print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
+          f"{r['positional_share']:.3f}, true match beats same pixel {tmr} of {r['true_match_points']}, "
+          f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

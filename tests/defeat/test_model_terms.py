@@ -1,0 +1,52 @@
+"""DeFeatModel's optional terms: known-warp positives and the feature-warp warm-up."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from defeat.config import validate
+from defeat.model import DeFeatModel
+
+SMALL = {"width": 8, "feat_width": 8, "feat_dims": 8, "feat_blocks": [1, 1, 1, 1]}
+
+
+def _batch(B=2, h=64, w=96):
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(B, 3, 3, h, w, generator=g)
+    K = torch.tensor([[0.6 * w, 0, w / 2], [0, 0.6 * w, h / 2], [0, 0, 1.0]]).expand(B, 3, 3).contiguous()
+    return images, K
+
+
+def _model(**loss):
+    torch.manual_seed(0)
+    cfg = validate({"model": SMALL, "loss": {"max_positives": 300, **loss}})
+    return DeFeatModel(cfg)
+
+
+def test_known_warp_term_is_added_and_trains_featnet():
+    images, K = _batch()
+    m = _model(known_warp_weight=0.5)
+    out = m(images, K, generator=torch.Generator().manual_seed(1))
+    assert "known_warp" in out and out["known_warp"] > 0
+    rest = out["photo"] + out["smooth"] + out["feat_warp"] + out["contrastive"]
+    assert out["loss"].item() == pytest.approx((rest + 0.5 * out["known_warp"]).item(), rel=1e-6)
+    out["known_warp"].backward()
+    feat_grad = sum(p.grad.abs().sum() for p in m.nets["feat"].parameters() if p.grad is not None)
+    assert feat_grad > 0
+    assert all(p.grad is None for p in m.nets["disp"].parameters())  # the term is FeatNet's alone
+
+
+def test_paper_objective_has_no_known_warp_term():
+    images, K = _batch()
+    out = _model()(images, K, generator=torch.Generator().manual_seed(1))
+    assert "known_warp" not in out
+
+
+def test_feature_warp_counts_only_after_the_warm_up():
+    images, K = _batch()
+    m = _model(feat_warp_warmup=10)
+    early = m(images, K, generator=torch.Generator().manual_seed(1), step=9)
+    late = m(images, K, generator=torch.Generator().manual_seed(1), step=10)
+    assert early["feat_warp"] > 0 and torch.allclose(early["feat_warp"], late["feat_warp"])
+    assert early["loss"].item() == pytest.approx((early["photo"] + early["smooth"] + early["contrastive"]).item(), rel=1e-6)
+    assert late["loss"].item() == pytest.approx((early["loss"] + late["feat_warp"]).item(), rel=1e-6)
