@@ -22,6 +22,11 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, unreadable or was made by an incompatible config."""
 
 
+class IncompatibleCheckpoint(CheckpointError):
+    """A readable checkpoint whose networks differ from the requested ones (another file of the
+    same run would differ the same way, so a resume does not fall back over it)."""
+
+
 def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:
     """Write ``obj`` to ``path`` through a temporary file and a rename, so a kill never leaves half a file."""
     path = Path(path)
@@ -62,18 +67,38 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a DeFeat-SLAM checkpoint (expected format {FORMAT!r})")
+    if not isinstance(ckpt.get("model"), dict) or not all(isinstance(v, torch.Tensor) for v in ckpt["model"].values()):
+        raise CheckpointError(f"{path}: 'model' is not a dict of tensors (damaged checkpoint)")
     try:
         ckpt["config"] = validate(ckpt["config"])
-    except ConfigError as exc:
+    except (ConfigError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: its config is invalid for this version: {exc}") from None
+    check_finite_weights(ckpt["model"], path)
     return ckpt
+
+
+def check_finite_weights(state: dict[str, torch.Tensor], path: str | Path) -> None:
+    """Refuse a state dict holding NaN or infinite values: networks with such weights give NaN
+    everywhere, which downstream would read as "no motion" or "no match" rather than fail."""
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{path}: {len(bad)} weight tensor(s) hold NaN or infinite values (e.g. {bad[0]}); "
+                              "the training diverged or the file is damaged: use an earlier checkpoint")
+
+
+def require_resumable(ckpt: dict, path: str | Path) -> None:
+    """Refuse a checkpoint without optimiser and scheduler state (an inference checkpoint)."""
+    if not isinstance(ckpt.get("optimizer"), dict) or not isinstance(ckpt.get("scheduler"), dict) \
+            or not isinstance(ckpt.get("step"), int):
+        raise CheckpointError(f"{path}: holds no optimiser/scheduler state (an inference checkpoint, e.g. from "
+                              "defeat.export?): a run cannot resume from it")
 
 
 def check_compatible(ckpt_cfg: dict, cfg: dict, path: str | Path) -> None:
     """Stop with the differing keys when a checkpoint's networks differ from the requested ones."""
     diffs = diff_sections(ckpt_cfg, cfg, "model")
     if diffs:
-        raise CheckpointError(f"{path} was trained with a different network config: " + "; ".join(diffs))
+        raise IncompatibleCheckpoint(f"{path} was trained with a different network config: " + "; ".join(diffs))
 
 
 def load_model_state(model: torch.nn.Module, state: dict, path: str | Path) -> None:
@@ -84,9 +109,9 @@ def load_model_state(model: torch.nn.Module, state: dict, path: str | Path) -> N
         if k not in own:
             unexpected.append(k)
         elif own[k].shape != v.shape:
-            raise CheckpointError(f"{path}: parameter {k} has shape {tuple(v.shape)}, "
+            raise IncompatibleCheckpoint(f"{path}: parameter {k} has shape {tuple(v.shape)}, "
                                   f"the model expects {tuple(own[k].shape)} (incompatible config)")
     missing = [k for k in own if k not in state]
     if missing or unexpected:
-        raise CheckpointError(f"{path}: incompatible parameters (missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise IncompatibleCheckpoint(f"{path}: incompatible parameters (missing {missing[:5]}, unexpected {unexpected[:5]})")
     model.load_state_dict(state)

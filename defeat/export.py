@@ -4,6 +4,10 @@
 
 Keeps the config, step and network weights; drops the optimiser state (two thirds
 of a training checkpoint). The result loads with ``torch.load(weights_only=True)``.
+
+``--out`` may not lie in a run's ``checkpoints/`` folder (an inference checkpoint there would
+replace what ``defeat.train --resume`` continues from), and an existing ``--out`` is replaced
+only when it is itself an export.
 """
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import sys
 from pathlib import Path
 
 from .checkpoint import CheckpointError, load_checkpoint, make_checkpoint, save_atomic
+from .cli import UsageError, check_out_file, guarded
 
 
 def export(src: Path, dst: Path) -> dict:
@@ -25,17 +30,42 @@ def export(src: Path, dst: Path) -> dict:
     return {"step": ck["step"], "bytes": dst.stat().st_size, "sha256_16": digest}
 
 
+def check_destination(src: Path, dst: Path) -> None:
+    """Refuse a ``dst`` that would overwrite a training checkpoint or a file export did not make."""
+    check_out_file(dst)
+    where = dst.resolve().parent
+    if where.name == "checkpoints" or where == src.resolve().parent or any(where.glob("step_*.pt")):
+        raise UsageError(f"--out {dst} lies in a run's checkpoints folder ({where}), where an inference "
+                         "checkpoint would replace what `defeat.train --resume` continues from; "
+                         "write it elsewhere (e.g. defeat/assets/NAME.pt)")
+    if dst.exists():
+        try:
+            own = "exported_from" in load_checkpoint(dst)["extra"]
+        except (CheckpointError, TypeError):
+            own = False
+        if not own:
+            raise UsageError(f"--out {dst} exists and is not an earlier export; it is left as it is: "
+                             "choose another file name or remove it yourself")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m defeat.export", description=__doc__.split("\n")[1])
-    p.add_argument("--run", required=True, help="training output folder")
-    p.add_argument("--checkpoint", default="last.pt", help="file under RUN/checkpoints/")
-    p.add_argument("--out", required=True)
+    p.add_argument("--run", type=Path, required=True, help="training output folder")
+    p.add_argument("--checkpoint", default="last.pt", help="file name under RUN/checkpoints/")
+    p.add_argument("--out", type=Path, required=True, help="the inference checkpoint to write")
     args = p.parse_args(argv)
-    try:
-        info = export(Path(args.run) / "checkpoints" / args.checkpoint, Path(args.out))
-    except CheckpointError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> int:
+    if Path(args.checkpoint).name != args.checkpoint:
+        raise UsageError(f"--checkpoint {args.checkpoint!r}: give a file name under {args.run}/checkpoints/, "
+                         "not a path")
+    src = args.run / "checkpoints" / args.checkpoint
+    if not src.is_file():
+        raise CheckpointError(f"checkpoint not found: {src}")
+    check_destination(src, args.out)
+    info = export(src, args.out)
     print(f"wrote {args.out}: step {info['step']}, {info['bytes'] / 1e6:.1f} MB, sha256 {info['sha256_16']}")
     return 0
 

@@ -6,12 +6,17 @@ writes ``OUT/depth_color/*.png`` (magma on inverse depth), ``OUT/depth16/*.png``
 (uint16, depth in metres times ``DEPTH_PNG_SCALE``), ``OUT/features/*.png`` (the
 descriptors projected linearly to RGB, one projection for all images) and
 ``OUT/predict.json`` (scale, checkpoint, config, version).
+
+The outputs are written into a temporary sibling of OUT and renamed into place when every image
+is done. OUT must be new, empty, or an earlier defeat.predict output (which is replaced); a folder
+holding anything else is refused before the networks run. Non-finite network outputs stop the run.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import cv2
@@ -20,8 +25,9 @@ import torch
 import torch.nn.functional as F
 
 from . import __version__
-from .checkpoint import CheckpointError, load_checkpoint, load_model_state
-from .config import ConfigError, validate
+from .checkpoint import load_checkpoint, load_model_state
+from .cli import check_writable_dir, foreign_entries, guarded, positive_int, refuse_foreign, replace_dir, staged_dir
+from .config import validate
 from .data.errors import DatasetError
 from .data.image_io import read_image
 from .device import pick_device
@@ -31,6 +37,15 @@ from .visualize import colorize_depth, colorize_features, feature_projection
 
 DEPTH_PNG_SCALE = 256.0  # KITTI depth convention: depth_m = png / 256
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+OUTPUT_ENTRIES = ("depth_color", "depth16", "features", "features_npy")  # beside predict.json
+
+
+def _finite(name: str, t: torch.Tensor, source: str) -> torch.Tensor:
+    """``t``, or ValueError when it holds NaN or inf (damaged weights or input): such maps would
+    otherwise pass downstream as plausible depth ("far") or descriptors ("no match")."""
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{source}: the network's {name} holds NaN or infinite values")
+    return t
 
 
 class DeFeatPredictor:
@@ -111,36 +126,66 @@ class DeFeatPredictor:
         m = self.cfg["model"]
         _, depth = disp_to_depth(self.model.nets["disp"](x)[0], m["min_depth"], m["max_depth"])
         feats = self.model.nets["feat"](x) if self.has_features else None
-        return depth.cpu(), None if feats is None else feats.cpu()
+        _finite("depth", depth, self.source)
+        return depth.cpu(), None if feats is None else _finite("descriptors", feats, self.source).cpu()
 
     @torch.inference_mode()
     def features(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> FeatNet's unit descriptors (B, n, h, w) at ``size`` (default: :attr:`input_size`)."""
         if not self.has_features:
             raise ValueError(f"checkpoint {self.source!r} has no FeatNet (model.use_features: false)")
-        return self.model.nets["feat"](self._prepare(images, tuple(size or self.input_size))).cpu()
+        feats = self.model.nets["feat"](self._prepare(images, tuple(size or self.input_size)))
+        return _finite("descriptors", feats, self.source).cpu()
 
     @torch.inference_mode()
     def relative_pose(self, src: torch.Tensor, dst: torch.Tensor) -> np.ndarray:
         """PoseNet prior: (B, 3, H, W) x 2 -> (B, 4, 4) float64 ``T_dst_src``."""
         T = self.model.pose(self._prepare(src, self.trained_size), self._prepare(dst, self.trained_size))
-        return T.double().cpu().numpy()
+        return _finite("relative pose", T, self.source).double().cpu().numpy()
 
 
 def list_images(folder: Path) -> list[Path]:
     if not folder.is_dir():
-        raise DatasetError(folder, "image folder not found", "pass --images a folder of PNG/JPEG frames")
+        problem = "is a file, not an image folder" if folder.exists() else "image folder not found"
+        raise DatasetError(folder, problem, "pass --images a folder of PNG/JPEG frames")
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise DatasetError(folder, "no images (expected .png/.jpg files)")
+    twice = sorted(s for s, n in Counter(f.stem for f in files).items() if n > 1)
+    if twice:  # the outputs are named by stem: one would overwrite the other
+        raise DatasetError(folder, f"{len(twice)} image names occur with two suffixes, e.g. {twice[0]!r}",
+                           "keep one file per frame name")
     return files
+
+
+def foreign_outputs(out: Path) -> list[str]:
+    """Entries of ``out`` that are not an earlier defeat.predict output ([]: safe to replace)."""
+    return foreign_entries(out, "predict.json", OUTPUT_ENTRIES)
+
+
+def check_out(out: Path) -> None:
+    """Before the networks run: ``out`` must be writable and new, empty or an earlier output."""
+    check_writable_dir(out)
+    refuse_foreign(out, foreign_outputs(out), "defeat.predict")
 
 
 def write_outputs(pred: DeFeatPredictor, files: list[Path], out: Path, batch: int = 8,
                   save_features: bool = False) -> dict:
     """Run the networks over ``files`` in batches and write the three kinds of picture
-    (and, with ``save_features``, the descriptor maps as float16 ``features_npy/NAME.npy``)."""
-    subs = ("depth_color", "depth16", "features") + (("features_npy",) if save_features and pred.has_features else ())
+    (and, with ``save_features``, the descriptor maps as float16 ``features_npy/NAME.npy``) into a
+    staging folder that replaces ``out`` when all are written (see :func:`check_out`)."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    check_out(out)
+    with staged_dir(out) as tmp:
+        record = _write_into(pred, files, tmp, batch, save_features)
+        replace_dir(tmp, out, lambda: foreign_outputs(out), "defeat.predict")
+    return record
+
+
+def _write_into(pred: DeFeatPredictor, files: list[Path], out: Path, batch: int, save_features: bool) -> dict:
+    subs = ("depth_color", "depth16") + (("features",) if pred.has_features else ()) \
+        + (("features_npy",) if save_features and pred.has_features else ())
     for sub in subs:
         (out / sub).mkdir(parents=True, exist_ok=True)
     projection = None
@@ -151,22 +196,27 @@ def write_outputs(pred: DeFeatPredictor, files: list[Path], out: Path, batch: in
         depth, feats = pred.depth_and_features(imgs.permute(0, 3, 1, 2))
         for i, f in enumerate(chunk):
             d = depth[i, 0].numpy()
-            cv2.imwrite(str(out / "depth_color" / f"{f.stem}.png"), cv2.cvtColor(colorize_depth(d), cv2.COLOR_RGB2BGR))
+            _imwrite(out / "depth_color" / f"{f.stem}.png", cv2.cvtColor(colorize_depth(d), cv2.COLOR_RGB2BGR))
             d16 = np.clip(np.round(d * DEPTH_PNG_SCALE), 0, 65535).astype(np.uint16)
-            cv2.imwrite(str(out / "depth16" / f"{f.stem}.png"), d16)
+            _imwrite(out / "depth16" / f"{f.stem}.png", d16)
             if feats is not None:
                 fm = feats[i].numpy()
                 projection = projection or feature_projection(fm)
                 rgb = colorize_features(fm, projection)
-                cv2.imwrite(str(out / "features" / f"{f.stem}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                _imwrite(out / "features" / f"{f.stem}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
                 if save_features:
                     np.save(out / "features_npy" / f"{f.stem}.npy", fm.astype(np.float16))
-    record = {"version": __version__, "checkpoint": pred.source, "images": len(files),
+    record = {"generator": "defeat.predict", "version": __version__, "checkpoint": pred.source, "images": len(files),
               "size": list(pred.input_size), "depth16_scale": DEPTH_PNG_SCALE,
               "depth16_meaning": "depth = png_value / depth16_scale, in the network's (monocular, up-to-scale) units",
               "features": pred.has_features, "config": pred.cfg}
     (out / "predict.json").write_text(json.dumps(record, indent=2))
     return record
+
+
+def _imwrite(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img):  # cv2 reports a failed write only through its return value
+        raise OSError(f"could not write {path}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,19 +225,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--images", required=True, help="folder of frames")
     p.add_argument("--out", required=True)
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--batch", type=positive_int, default=8, help="images per network call (>= 1)")
     p.add_argument("--save-features", action="store_true",
                    help="also write the descriptor maps as float16 (n, h, w) features_npy/NAME.npy")
     args = p.parse_args(argv)
-    try:
-        pred = DeFeatPredictor.from_checkpoint(args.checkpoint, args.device)
-        files = list_images(Path(args.images))
-        write_outputs(pred, files, Path(args.out), args.batch, args.save_features)
-    except (CheckpointError, ConfigError, DatasetError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote depth_color/, depth16/ (depth = png / {DEPTH_PNG_SCALE:g}), features/ and predict.json "
-          f"for {len(files)} images to {args.out}")
+    return guarded(lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    files = list_images(Path(args.images))
+    check_out(out)
+    pred = DeFeatPredictor.from_checkpoint(args.checkpoint, args.device)
+    rec = write_outputs(pred, files, out, args.batch, args.save_features)
+    feats = ", features/" + (", features_npy/" if args.save_features else "") if rec["features"] else ""
+    print(f"wrote depth_color/, depth16/ (depth = png / {DEPTH_PNG_SCALE:g}){feats} and predict.json "
+          f"for {rec['images']} images to {out}")
     return 0
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -18,14 +19,15 @@ from pathlib import Path
 
 import torch
 import torch.distributed as dist
+import yaml
 from tqdm import tqdm
 
 from . import __version__
-from .checkpoint import (CheckpointError, check_compatible, load_checkpoint, load_model_state,
-                         make_checkpoint, save_atomic)
-from .config import ConfigError, load_config
+from .checkpoint import (CheckpointError, IncompatibleCheckpoint, check_compatible, load_checkpoint,
+                         load_model_state, make_checkpoint, require_resumable, save_atomic)
+from .cli import UsageError, check_writable_dir, existing_file, guarded, positive_int
+from .config import load_config
 from .data.aligned import AlignedPairs
-from .data.errors import DatasetError
 from .device import pick_device
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
@@ -112,6 +114,7 @@ class Trainer:
 
     def resume(self, path: Path) -> None:
         ck = load_checkpoint(path, map_location=self.device)
+        require_resumable(ck, path)  # checked before anything is loaded: a refused file changes nothing
         check_compatible(ck["config"], self.cfg, path)
         load_model_state(self.module, ck["model"], path)
         self.opt.load_state_dict(ck["optimizer"])
@@ -210,22 +213,114 @@ class Trainer:
 
 
 def truncate_log(path: Path, step: int) -> None:
-    """Drop log lines past ``step``: a killed run may have logged steps its last checkpoint never saw."""
+    """Drop log lines past ``step``: a killed run may have logged steps its last checkpoint never saw
+    (and may have been killed in the middle of a line, which is dropped too, with a warning)."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    keep = []
+    for ln in path.read_text().splitlines():
+        try:
+            if ln.strip() and json.loads(ln)["step"] <= step:
+                keep.append(ln)
+        except (ValueError, KeyError, TypeError):
+            print(f"warning: {path}: dropped a damaged log line {ln[:60]!r}", file=sys.stderr)
     path.write_text("".join(ln + "\n" for ln in keep))
+
+
+# Ranges of the values the loop counts, divides or slices with (dotted key, test, what is allowed);
+# the config's own validation (defeat.config) checks keys and types.
+_RANGES = (
+    ("seed", lambda v: v >= 0, "an integer >= 0"),
+    ("train.batch_size", lambda v: v >= 1, "an integer >= 1"),
+    ("train.max_steps", lambda v: v >= 1, "an integer >= 1"),
+    ("train.lr", lambda v: v >= 0, "a finite number >= 0"),
+    ("train.lr_decay_steps", lambda v: v >= 0, "an integer >= 0 (0: constant)"),
+    ("train.lr_decay", lambda v: v > 0, "a finite number > 0"),
+    ("train.weight_decay", lambda v: v >= 0, "a finite number >= 0"),
+    ("train.log_every", lambda v: v >= 1, "an integer >= 1"),
+    ("train.ckpt_every", lambda v: v >= 1, "an integer >= 1"),
+    ("train.keep_checkpoints", lambda v: v >= 0, "an integer >= 0 (0: keep all)"),
+    ("train.grad_clip", lambda v: v >= 0, "a finite number >= 0 (0: off)"),
+    ("train.max_bad_steps", lambda v: v >= 1, "an integer >= 1"),
+    ("data.frame_gap", lambda v: v >= 1, "an integer >= 1"),
+    ("data.stride", lambda v: v >= 1, "an integer >= 1"),
+    ("data.max_frames", lambda v: v is None or v >= 1, "null (all) or an integer >= 1"),
+    ("data.size", lambda v: len(v) == 2 and all(isinstance(x, int) and x >= 32 for x in v),
+     "[height, width], multiples of 32 and >= 32"),
+    ("data.color_jitter", lambda v: v >= 0, "a finite number >= 0"),
+    ("cross_domain.batch_size", lambda v: v >= 1, "an integer >= 1"),
+)
+
+
+def check_ranges(cfg: dict) -> None:
+    """Refuse a training config value outside its range, naming the key, the value and what is allowed."""
+    for key, ok, allowed in _RANGES:
+        node = cfg
+        for part in key.split("."):
+            node = node[part]
+        finite = not isinstance(node, float) or math.isfinite(node)
+        try:
+            good = finite and bool(ok(node))
+        except TypeError:
+            good = False
+        if not good:
+            raise UsageError(f"config key '{key}' = {node!r}: must be {allowed}")
+    for key in ("train.init_from", "model.pretrained"):
+        section, name = key.split(".")
+        path = cfg[section][name]
+        if path is not None and not Path(path).is_file():
+            raise UsageError(f"config key '{key}' = {path!r}: no such file")
+
+
+def check_out(out: Path, resume: bool) -> None:
+    """Before any work: OUT must be a writable folder; a fresh run must not start over a run there
+    (it would truncate that run's log and replace its checkpoints), and --resume needs a checkpoint."""
+    check_writable_dir(out)
+    ckdir = out / "checkpoints"
+    found = [out / n for n in ("run.json", "metrics.jsonl") if (out / n).exists()]
+    found += sorted(ckdir.glob("*.pt")) if ckdir.is_dir() else []
+    if resume and not any(p.parent == ckdir for p in found):
+        raise CheckpointError(f"--resume: no checkpoint in {ckdir} (start without --resume)")
+    if not resume and found:
+        raise UsageError(f"--out {out} already holds a training run ({found[0].name}): pass --resume to "
+                         "continue it, or choose another --out")
+
+
+def resume_newest(trainer: Trainer, ckdir: Path) -> Path:
+    """Resume from ``last.pt``, else from the newest periodic checkpoint that loads; returns the file used.
+
+    Why: a kill during a copy or a full disk can leave ``last.pt`` truncated while the periodic
+    checkpoint beside it is intact. A checkpoint of other networks stops the resume (the run's
+    other checkpoints differ the same way).
+    """
+    candidates = [ckdir / "last.pt"] + sorted(ckdir.glob("step_*.pt"), reverse=True)
+    problems = []
+    for path in candidates:
+        if not path.is_file():
+            continue
+        try:
+            trainer.resume(path)
+        except IncompatibleCheckpoint:
+            raise
+        except CheckpointError as exc:
+            problems.append(str(exc))
+            print(f"warning: {exc}", file=sys.stderr)
+            continue
+        if problems:
+            print(f"resuming from {path} (step {trainer.step}) instead", file=sys.stderr)
+        return path
+    raise CheckpointError(f"--resume: no intact checkpoint in {ckdir}: " + "; ".join(problems or ["none found"]))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m defeat.train", description=__doc__.split("\n")[1])
     p.add_argument("--config", required=True, help="YAML file under configs/train/")
     p.add_argument("--out", required=True, help="run folder (metrics.jsonl, checkpoints/)")
-    p.add_argument("--max-steps", type=int, default=None, help="override train.max_steps")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="override train.max_steps (>= 1)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
     p.add_argument("--data-root", default=None, help="root of the datasets (else $DEFEAT_DATA_ROOT)")
-    p.add_argument("--pretrained", default=None, metavar="PATH",
+    p.add_argument("--pretrained", type=existing_file, default=None, metavar="PATH",
                    help="local torchvision-format ImageNet ResNet state dict for the encoders (model.pretrained)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set train.lr=2e-4 (repeatable)")
@@ -249,41 +344,67 @@ def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        cfg = load_config(args.config, args.overrides)
-        if args.max_steps is not None:
-            cfg["train"]["max_steps"] = args.max_steps
-        if args.pretrained is not None:
-            cfg["model"]["pretrained"] = args.pretrained
-        rank, world, device = setup_distributed(args.device)
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        data = build_data(cfg, args.data_root)
-        cross = build_cross(cfg, args.data_root)
-        trainer = Trainer(cfg, out, device, data, rank, world, cross)
-        last = out / "checkpoints" / "last.pt"
-        if args.resume:
-            if not last.exists():
-                raise CheckpointError(f"--resume: no checkpoint at {last} (start without --resume)")
-            trainer.resume(last)
-        elif cfg["train"]["init_from"]:
-            trainer.init_weights(Path(cfg["train"]["init_from"]))
-        if rank == 0:
-            record = {"version": __version__, "config": cfg, "command": sys.argv, "world_size": world,
-                      "device": str(device), "triplets": 0 if data is None else len(data), "started_step": trainer.step,
-                      "cross_domain_pairs": 0 if cross is None else len(cross)}
-            (out / "run.json").write_text(json.dumps(record, indent=2))
-            what = f"{len(data)} triplets" if data is not None else f"{len(cross)} aligned pairs (FeatNet only)"
-            print(f"training on {what} at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
-                  f"{world} process(es) on {device}; writing {out}", file=sys.stderr)
-        trainer.run(cfg["train"]["max_steps"])
-        if rank == 0:
-            print(f"done: step {trainer.step}; checkpoint {last}; log {out / 'metrics.jsonl'}", file=sys.stderr)
-    except (ValueError, DatasetError, CheckpointError) as exc:  # ConfigError is a ValueError
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return guarded(lambda: _main(args))
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    mark = getattr(exc, "problem_mark", None)
+    return f"{getattr(exc, 'problem', None) or exc}" + (f" at line {mark.line + 1}" if mark is not None else "")
+
+
+def load_train_config(path: str, overrides: list[str]) -> dict:
+    """:func:`defeat.config.load_config`, with YAML syntax errors naming the file or the --set value."""
+    try:
+        if Path(path).is_file():
+            yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as exc:
+        raise UsageError(f"--config {path} is not valid YAML: {_yaml_problem(exc)}") from None
+    for item in overrides:
+        try:
+            yaml.safe_load(item.partition("=")[2])
+        except yaml.YAMLError as exc:
+            raise UsageError(f"--set {item!r}: the value is not valid YAML ({_yaml_problem(exc)})") from None
+    return load_config(path, overrides)
+
+
+def _main(args: argparse.Namespace) -> int:
+    cfg = load_train_config(args.config, args.overrides)
+    if args.max_steps is not None:
+        cfg["train"]["max_steps"] = args.max_steps
+    if args.pretrained is not None:
+        cfg["model"]["pretrained"] = str(args.pretrained)
+    check_ranges(cfg)
+    out = Path(args.out)
+    check_out(out, args.resume)
+    rank, world, device = setup_distributed(args.device)
+    out.mkdir(parents=True, exist_ok=True)
+    data = build_data(cfg, args.data_root)
+    cross = build_cross(cfg, args.data_root)
+    trainer = Trainer(cfg, out, device, data, rank, world, cross)
+    last = out / "checkpoints" / "last.pt"
+    resumed = None
+    if args.resume:
+        resumed = resume_newest(trainer, out / "checkpoints")
+    elif cfg["train"]["init_from"]:
+        trainer.init_weights(Path(cfg["train"]["init_from"]))
+    if rank == 0:
+        record = {"version": __version__, "config": cfg, "command": sys.argv, "world_size": world,
+                  "device": str(device), "triplets": 0 if data is None else len(data), "started_step": trainer.step,
+                  "cross_domain_pairs": 0 if cross is None else len(cross)}
+        (out / "run.json").write_text(json.dumps(record, indent=2))
+        what = f"{len(data)} triplets" if data is not None else f"{len(cross)} aligned pairs (FeatNet only)"
+        print(f"training on {what} at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
+              f"{world} process(es) on {device}; writing {out}", file=sys.stderr)
+    started = trainer.step
+    trainer.run(cfg["train"]["max_steps"])
+    if rank == 0:
+        # no step run and none saved (already at max_steps): the state is the one resumed from
+        saved = trainer.step != started or trainer.step % cfg["train"]["ckpt_every"] != 0
+        final = last if saved or resumed is None else resumed
+        print(f"done: step {trainer.step}; checkpoint {final}; log {out / 'metrics.jsonl'}", file=sys.stderr)
     return 0
 
 

@@ -8,8 +8,8 @@ Sections (all but multisession by default):
             same resolution (``slam.run`` metrics.json), and one training step against the bare
             forward+backward of the three networks;
   long      per-frame cost at two frames of a long synthetic drive at the network size (must not grow);
-  accuracy  ATE (Sim(3)) and RPE on kitti_07, synthetic_day and synthetic_night for the defeat, orb and
-            sift front ends and PoseNet alone (``defeat.profile vo``);
+  accuracy  ATE (Sim(3)) and RPE on kitti_07, synthetic_day and synthetic_night for the defeat, orb,
+            sift and xfeat front ends (xfeat: the ``[xfeat]`` extra) and PoseNet alone (``defeat.profile vo``);
   ablation  full vs "no feat" checkpoint: depth abs_rel / a1 by day and by night (median scaling, no crop,
             1e-3..80 m) and ATE by night;
   features  SAND AUC (global, local) of FeatNet, ORB and SIFT descriptors, day-to-day and day-to-night;
@@ -122,8 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-cache", default=None, help="rendered synthetic worlds (default OUT/../bench_data)")
     p.add_argument("--sections", default=",".join(DEFAULT_SECTIONS),
                    help=f"comma list of {', '.join(SECTIONS)} (default: all but multisession)")
-    p.add_argument("--frontends", default=",".join(FRONTENDS), help="accuracy front ends (defeat,orb,sift,posenet)")
-    p.add_argument("--long-frontend", choices=["defeat", "orb", "sift"], default=None,
+    p.add_argument("--frontends", default=",".join(FRONTENDS), help=f"accuracy front ends ({','.join(FRONTENDS)})")
+    p.add_argument("--long-frontend", choices=[f for f in FRONTENDS if f != "posenet"], default=None,
                    help="front end of the long drive (default defeat with a checkpoint, else orb)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change one size of the run, e.g. --set synth_frames=100 --set long_probes=100,1000")

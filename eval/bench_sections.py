@@ -14,7 +14,7 @@ import numpy as np
 from .bench_runner import REPO, Runner, StepError, ensure_synthetic, parse_json_stdout
 from .reference_vo import ReferenceVOConfig, evaluate_reference
 
-FRONTENDS = ("defeat", "orb", "sift", "posenet")
+FRONTENDS = ("defeat", "orb", "sift", "xfeat", "posenet")  # xfeat: slam.run needs the [xfeat] extra
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
 FRAME_TIME_KEYS = ("frame_seconds", "frame_times", "per_frame_seconds")
 # the SLAM config each (sequence, front end) runs with in the accuracy section: the ones the README's

@@ -16,11 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
+from .cli import guarded, nonneg_float, positive_float
 from .errors import EvalInputError
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -116,7 +118,14 @@ def read_depth(path: str | Path, png_scale: float = 256.0) -> np.ndarray:
     """Read a depth map `(H, W)` in metres: .npy (metres) or 16-bit PNG (value / png_scale, 0 = none)."""
     path = Path(path)
     if path.suffix == ".npy":
-        d = np.load(path)
+        try:
+            d = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:  # truncated, empty, pickled or not an .npy at all
+            raise EvalInputError(path, f"not a readable .npy array ({type(e).__name__}: {e})",
+                                 "write depth with numpy.save as a float (H, W) array") from None
+        if not isinstance(d, np.ndarray) or not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
+            raise EvalInputError(path, f"holds {getattr(d, 'dtype', type(d))}, not numbers",
+                                 "write depth as a float (H, W) array")
         d = np.squeeze(d)
         if d.ndim != 2:
             raise EvalInputError(path, f"depth array has shape {d.shape}, expected (H, W)")
@@ -124,7 +133,7 @@ def read_depth(path: str | Path, png_scale: float = 256.0) -> np.ndarray:
     if path.suffix == ".png":
         import cv2
 
-        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
         if d is None:
             raise EvalInputError(path, "cannot read PNG")
         if d.dtype != np.uint16 or d.ndim != 2:
@@ -137,9 +146,14 @@ def read_depth(path: str | Path, png_scale: float = 256.0) -> np.ndarray:
 def _depth_files(folder: Path) -> dict[str, Path]:
     if not folder.is_dir():
         raise EvalInputError(folder, "depth folder not found")
-    files = {p.stem: p for p in sorted(folder.iterdir()) if p.suffix in (".npy", ".png")}
+    found = [p for p in sorted(folder.iterdir()) if p.suffix in (".npy", ".png")]
+    files = {p.stem: p for p in found}
     if not files:
         raise EvalInputError(folder, "no .npy or .png depth maps in folder")
+    if len(files) != len(found):  # NAME.npy beside NAME.png: which one is meant?
+        twice = sorted(s for s, n in Counter(p.stem for p in found).items() if n > 1)
+        raise EvalInputError(folder, f"{len(twice)} depth maps exist as both .npy and .png, e.g. {twice[0]!r}",
+                             "keep one file per frame")
     return files
 
 
@@ -153,11 +167,11 @@ def evaluate_depth_folders(pred_dir: str | Path, gt_dir: str | Path, png_scale: 
                              "predictions must share the ground truth's file names (stem)")
     per = []
     for stem, gpath in gts.items():
-        pred = read_depth(preds[stem], pred_png_scale or png_scale)
+        pred, gt = read_depth(preds[stem], pred_png_scale or png_scale), read_depth(gpath, png_scale)
         try:
-            per.append(compute_depth_metrics(pred, read_depth(gpath, png_scale), **kwargs))
+            per.append(compute_depth_metrics(pred, gt, **kwargs))
         except ValueError as err:
-            raise EvalInputError(gpath, str(err)) from None
+            raise EvalInputError(preds[stem], f"{err} (against {gpath})") from None
     return aggregate_depth_metrics(per)
 
 
@@ -165,22 +179,25 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m eval.depth", description="Eigen depth metrics over folders.")
     p.add_argument("--pred", required=True, help="folder of predicted depth (.npy metres or 16-bit .png)")
     p.add_argument("--gt", required=True, help="folder of ground-truth depth, same file stems")
-    p.add_argument("--png-scale", type=float, default=256.0, help="PNG value per metre (KITTI: 256)")
-    p.add_argument("--pred-png-scale", type=float, default=None, help="PNG scale of predictions if different")
+    p.add_argument("--png-scale", type=positive_float, default=256.0, help="PNG value per metre, > 0 (KITTI: 256)")
+    p.add_argument("--pred-png-scale", type=positive_float, default=None,
+                   help="PNG scale of predictions if different (> 0)")
     p.add_argument("--crop", choices=("eigen", "garg", "none"), default="eigen")
     p.add_argument("--no-median-scaling", action="store_true", help="predictions are metric (stereo, known scale)")
-    p.add_argument("--min-depth", type=float, default=1e-3)
-    p.add_argument("--max-depth", type=float, default=80.0)
+    p.add_argument("--min-depth", type=nonneg_float, default=1e-3, help="metres, >= 0")
+    p.add_argument("--max-depth", type=positive_float, default=80.0, help="metres, > --min-depth")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    try:
-        res = evaluate_depth_folders(a.pred, a.gt, a.png_scale, a.pred_png_scale,
-                                     median_scaling=not a.no_median_scaling,
-                                     crop=None if a.crop == "none" else a.crop,
-                                     min_depth=a.min_depth, max_depth=a.max_depth)
-    except EvalInputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _main(a))
+
+
+def _main(a: argparse.Namespace) -> int:
+    if a.max_depth <= a.min_depth:
+        raise ValueError(f"--max-depth {a.max_depth:g} must be greater than --min-depth {a.min_depth:g}")
+    res = evaluate_depth_folders(a.pred, a.gt, a.png_scale, a.pred_png_scale,
+                                 median_scaling=not a.no_median_scaling,
+                                 crop=None if a.crop == "none" else a.crop,
+                                 min_depth=a.min_depth, max_depth=a.max_depth)
     if a.json:
         print(json.dumps(res, indent=2))
     else:

@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+from defeat.cli import positive_int
+
 from . import run
 
 
@@ -38,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m slam.demo", description=__doc__.split("\n")[0])
     p.add_argument("--out", default="runs/slam_demo", help="output folder (day/ and night/ inside)")
     p.add_argument("--checkpoint", default=None, help="DeFeat checkpoint (default: the committed demo model)")
-    p.add_argument("--max-frames", type=int, default=None, help="frames per run (default: all 300)")
+    p.add_argument("--max-frames", type=positive_int, default=None, help="frames per run (default: all 300)")
     p.add_argument("--data-root", default=None)
     args = p.parse_args(argv)
     out = Path(args.out)

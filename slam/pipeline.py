@@ -32,7 +32,7 @@ from .rotation_factors import RotationFactorConfig, rotation_factors
 from .run_graph import RunGraph
 from .track_linking import TrackLinkingConfig, link_tracks
 from .tracker import Tracker, TrackerConfig
-from .types import Keyframe
+from .types import Keyframe, TrackResult
 
 log = logging.getLogger(__name__)
 REFERENCE_ID_OFFSET = 1_000_000  # reference keyframes' ids in the pose graph (unique across sessions)
@@ -63,6 +63,22 @@ class RunResult:
     frame_seconds: list[float] = field(default_factory=list)  # wall time per frame (chunked network time shared)
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
     final_adjustment: dict = field(default_factory=dict)  # statistics of track linking and the global adjustment
+    status: list[str] = field(default_factory=list)  # (N,) per frame: "tracked", "predicted" or "lost" (frame_status)
+
+
+def frame_status(r: TrackResult) -> str:
+    """What a frame's pose rests on: "tracked" (geometry estimated it, or it is the run's first keyframe,
+    the origin), "predicted" (geometry failed: PoseNet or the motion model gave it) or "lost" (no
+    estimate at all: an unreadable frame, no textured frame yet, a monocular initialisation that never
+    completed). Why: a run on garbage (all-black frames) is all predictions, and its trajectory would
+    otherwise be scored like a tracked one."""
+    if r.method in ("pnp", "essential"):
+        return "tracked"
+    if r.method == "init":
+        return "tracked" if r.is_keyframe else "lost"
+    if r.method == "prior" and not r.extra.get("no_pose"):
+        return "predicted"
+    return "lost"
 
 
 def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
@@ -263,7 +279,8 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         K=np.asarray(min(tracker.keyframes.values(), key=lambda k: k.kf_id).K),  # global_ba.refine_focal may refine it
         relocalised=relocalised,
         merge_scale=merge_scale, frame_seconds=frame_seconds,
-        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats)
+        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats,
+        status=[frame_status(r) for r in tracker.results])
 
 
 def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False

@@ -11,6 +11,16 @@ session.npz/session.json (for a later --reference) and map.ply / map_points.ply 
 Scale: with learned depth the trajectory is in the network's units; the classical front ends
 without a checkpoint run monocular VO whose unit is the length of the first baseline. Metrics
 against ground truth are reported after Sim(3) alignment (scale recovered) and SE(3) alignment.
+
+Validity: metrics.json says per frame whether its pose was tracked (geometry), only predicted
+(PoseNet / motion model after geometry failed) or lost, and over which frames each metric was
+computed. A run with fewer than ``validity.min_tracked_fraction`` of its frames tracked, or with a
+non-finite pose, is written with ``"valid": false`` and its reason, and exits with status 3
+(garbage in, such as all-black frames, must not read as a result).
+
+Outputs: --out is checked before the run (a file, an unwritable place, or a folder holding files
+named like these outputs that an earlier slam.run did not write is refused); files are written
+into a temporary folder and renamed into place, other files in --out are left alone.
 """
 from __future__ import annotations
 
@@ -24,9 +34,15 @@ from typing import Optional
 import numpy as np
 
 from defeat import __version__
-from defeat.data.errors import DatasetError
+from defeat.cli import UsageError, check_writable_dir, guarded, positive_int, publish_files, staged_dir
+
+from .config import FRONTEND_KINDS
 
 log = logging.getLogger("slam.run")
+GENERATOR = "slam.run"
+OUTPUT_FILES = ("trajectory.kitti.txt", "trajectory.tum.txt", "keyframes.tum.txt", "metrics.json", "trajectory.png",
+                "session.npz", "session.json", "map.ply", "map_points.ply")
+EXIT_INVALID = 3  # the run finished but its result is not a trajectory (metrics.json "valid": false)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequence", default="synthetic_night", help="registry name or folder (default synthetic_night)")
     p.add_argument("--data-root", default=None, help="data root (default: $DEFEAT_DATA_ROOT or configs/sequences.yaml)")
     p.add_argument("--checkpoint", default=None, help="trained DeFeat checkpoint (default defeat/assets/demo_xdomain.pt, else demo.pt)")
-    p.add_argument("--frontend", choices=["defeat", "orb", "sift"], default=None,
+    p.add_argument("--frontend", choices=FRONTEND_KINDS, default=None,
                    help="front end (default: the config's frontend.kind)")
     p.add_argument("--reference", default=None, help="output folder of an earlier run to localise against")
     p.add_argument("--map", action="store_true", help="fuse keyframe depth into map.ply (needs learned depth)")
@@ -42,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="SLAM config YAML (default configs/slam/default.yaml)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set tracker.ratio=0.8 (repeatable)")
-    p.add_argument("--max-frames", type=int, default=None, help="process only the first N frames")
+    p.add_argument("--max-frames", type=positive_int, default=None, help="process only the first N frames (>= 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -58,21 +74,77 @@ def _metrics(gt: np.ndarray, est: np.ndarray) -> dict:
     return {align: r.metrics for align, r in _evaluate(gt, est).items()}
 
 
+def check_out(out: Path, reference: Optional[str] = None) -> None:
+    """Before the run: ``out`` must be a writable folder whose files named like the outputs, if any,
+    were written by an earlier slam.run (its metrics.json says so); not the ``--reference`` folder."""
+    check_writable_dir(out)
+    if reference and Path(reference).resolve() == out.resolve():
+        raise UsageError(f"--out {out} is the --reference folder: the run would replace the session it "
+                         "localises against; choose another --out")
+    clash = [n for n in OUTPUT_FILES if (out / n).exists()]
+    folders = [n for n in clash if (out / n).is_dir()]
+    if folders:
+        raise UsageError(f"--out {out}: {folders[0]} is a folder; slam.run writes a file of that name")
+    if clash and not _written_by_us(out / "metrics.json"):
+        raise UsageError(f"--out {out} holds {', '.join(clash[:4])} not written by an earlier slam.run "
+                         "(no slam.run metrics.json): they would be overwritten; choose another --out")
+
+
+def _written_by_us(metrics: Path) -> bool:
+    try:
+        m = json.loads(metrics.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(m, dict) and (m.get("generator") == GENERATOR or {"sequence", "frontend", "frames"} <= set(m))
+
+
+def validity(res, min_tracked_fraction: float) -> dict:
+    """``valid``, its ``reason`` and the per-frame facts behind it (see the module docstring)."""
+    n = len(res.poses)
+    status = list(res.status) if len(res.status) == n else ["lost"] * n  # no verdict: nothing is claimed
+    counts = {k: status.count(k) for k in ("tracked", "predicted", "lost")}
+    frac = counts["tracked"] / max(n, 1)
+    bad_poses = int((~np.isfinite(res.poses).all(axis=(1, 2))).sum())
+    reason = None
+    if bad_poses:
+        reason = f"{bad_poses} of {n} poses are not finite"
+    elif frac < min_tracked_fraction:
+        reason = (f"only {counts['tracked']} of {n} frames tracked ({frac:.0%} < validity.min_tracked_fraction "
+                  f"{min_tracked_fraction:.0%}); {counts['predicted']} predicted, {counts['lost']} lost")
+    return {"valid": reason is None, "invalid_reason": reason, "finite": bad_poses == 0,
+            "frame_status": counts, "tracked_fraction": frac,
+            "frames_predicted": [i for i, s in enumerate(status) if s == "predicted"],
+            "frames_lost": [i for i, s in enumerate(status) if s == "lost"]}
+
+
 def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Optional[str], reference: Optional[str],
                   make_map: bool, checkpoint_sha256: Optional[str] = None) -> dict:
-    """Write every output file; returns the metrics dict (also in metrics.json)."""
+    """Write every output file (staged, then renamed into ``out``); returns the metrics dict (also in metrics.json)."""
+    with staged_dir(out) as tmp:
+        metrics = _write_into(tmp, out, seq, res, cfg, frontend, checkpoint, reference, make_map, checkpoint_sha256)
+        publish_files(tmp, out)
+    return metrics
+
+
+def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Optional[str],
+                reference: Optional[str], make_map: bool, checkpoint_sha256: Optional[str]) -> dict:
+    """:func:`write_outputs` into the staging folder ``tmp``; paths in metrics.json name ``out``."""
     from eval.trajectory import plot_trajectories, write_kitti, write_tum
     from . import session as ses
 
-    out.mkdir(parents=True, exist_ok=True)
     n = len(res.poses)
-    paths = {"trajectory_kitti": out / "trajectory.kitti.txt", "trajectory_tum": out / "trajectory.tum.txt",
-             "keyframes_tum": out / "keyframes.tum.txt", "metrics": out / "metrics.json"}
+    paths = {"trajectory_kitti": tmp / "trajectory.kitti.txt", "trajectory_tum": tmp / "trajectory.tum.txt",
+             "keyframes_tum": tmp / "keyframes.tum.txt", "metrics": tmp / "metrics.json"}
+    check = validity(res, float(cfg["validity"]["min_tracked_fraction"]))
     write_kitti(paths["trajectory_kitti"], res.poses)
     write_tum(paths["trajectory_tum"], res.timestamps, res.poses)
     kf_ts = np.array([kf.timestamp for kf in res.keyframes])
     write_tum(paths["keyframes_tum"], kf_ts, np.stack([res.kf_poses[kf.kf_id] for kf in res.keyframes]))
     metrics = {
+        "valid": check["valid"], "invalid_reason": check["invalid_reason"], "generator": GENERATOR,
+        "frame_status": check["frame_status"], "tracked_fraction": check["tracked_fraction"],
+        "metrics_over": f"all {n} frames (tracked, predicted and lost alike); ate_sim3_tracked_only: the "
+                        f"{check['frame_status']['tracked']} tracked frames",
         "sequence": seq.name, "frontend": frontend, "frames": n, "keyframes": len(res.keyframes),
         "fps": res.fps, "seconds": res.seconds, "loop_closures": res.n_loops,
         "cross_session_closures": res.n_cross_session, "tracking_failures": int(res.lost.sum()),
@@ -83,9 +155,12 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
         "working_size": list(res.working_size), "frame_seconds": [round(t, 5) for t in res.frame_seconds],
         "checkpoint": checkpoint, "reference": reference,
         "scale": _scale_note(frontend, res), "version": __version__, "config": cfg,
+        "frames_predicted": check["frames_predicted"], "frames_lost": check["frames_lost"],
     }
     m = None
-    if seq.poses is not None:
+    if seq.poses is not None and not check["finite"]:
+        metrics.update(ate_sim3=None, ate_se3=None, eval_error=check["invalid_reason"])
+    elif seq.poses is not None:
         gt = seq.poses[:n]
         try:
             detailed = _evaluate(gt, res.poses)
@@ -95,6 +170,7 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
         except ValueError as e:  # e.g. a degenerate (straight, too short) path cannot be Sim(3)-aligned
             log.warning("no trajectory metrics: %s", e)
             metrics.update(ate_sim3=None, ate_se3=None, eval_error=str(e))
+        metrics["ate_sim3_tracked_only"] = _tracked_ate(gt, res)
     if m is not None:
         metrics.update(ate_sim3=m["sim3"]["ate_rmse"], ate_se3=m["se3"]["ate_rmse"],
                        rpe_trans=m["sim3"]["rpe_trans_rmse"], rpe_rot_deg=m["sim3"]["rpe_rot_deg_rmse"],
@@ -105,11 +181,12 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
         paths["plot"] = out / "trajectory.png"
         aligned = detailed["sim3"]  # the plot shows what the ATE measured
         plot_trajectories(aligned.gt, aligned.est_aligned, paths["plot"], errors=aligned.ate,
-                          title=f"{seq.name} [{frontend}] ATE(Sim3) {m['sim3']['ate_rmse']:.3f} m")
-    ses.save_run(out, res.keyframes, res.kf_poses,
+                          title=f"{seq.name} [{frontend}] ATE(Sim3) {m['sim3']['ate_rmse']:.3f} m"
+                                + ("" if check["valid"] else " - INVALID RUN"))
+    ses.save_run(tmp, res.keyframes, res.kf_poses,
                  {"sequence": seq.name, "frontend": frontend, "checkpoint": checkpoint, "condition": seq.condition,
                   "working_size": list(res.working_size), "checkpoint_sha256": checkpoint_sha256 or checkpoint_digest(checkpoint)})
-    paths["session"] = out / ses.JSON
+    paths["session"] = tmp / ses.JSON
     if make_map:
         if all(kf.feats.depth is None for kf in res.keyframes):
             log.warning("--map: the %s front end has no learned depth (no checkpoint); no map written", frontend)
@@ -118,10 +195,23 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
 
             mc = cfg["mapping"]
             mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
-            paths.update({f"map_{k}": v for k, v in mapping.save_map(out, mesh, pcd).items()})
-    metrics["outputs"] = {k: str(v) for k, v in paths.items()}
+            paths.update({f"map_{k}": v for k, v in mapping.save_map(tmp, mesh, pcd).items()})
+    metrics["outputs"] = {k: str(out / Path(v).name) for k, v in paths.items()}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, default=_json_default))
     return metrics
+
+
+def _tracked_ate(gt: np.ndarray, res) -> Optional[float]:
+    """ATE (Sim(3)) over the tracked frames alone (None with fewer than 3 or a degenerate path)."""
+    from eval.trajectory import evaluate
+
+    ids = [i for i, s in enumerate(res.status) if s == "tracked"]
+    if len(ids) < 3 or not np.isfinite(res.poses[ids]).all():
+        return None
+    try:
+        return evaluate(gt[ids], res.poses[ids], align="sim3")["ate_rmse"]
+    except ValueError:
+        return None
 
 
 def checkpoint_digest(checkpoint: Optional[str]) -> Optional[str]:
@@ -163,19 +253,7 @@ def _scale_note(frontend: str, res) -> str:
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return _main(args)
-    except DatasetError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:  # CheckpointError and friends: a message, not a traceback
-        if type(e).__name__ in ("CheckpointError", "ConfigError"):
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        raise
+    return guarded(lambda: _main(args))
 
 
 def _main(args) -> int:
@@ -191,7 +269,13 @@ def _main(args) -> int:
     frontend = args.frontend or cfg["frontend"]["kind"]
     cfg["frontend"]["kind"] = frontend
     torch.manual_seed(int(cfg["seed"]))
+    out = Path(args.out) if args.out else None
+    if out is not None:  # checked before anything is read or computed
+        check_out(out, args.reference)
     seq = open_sequence(args.sequence, args.data_root)
+    if out is None:
+        out = Path("runs") / "slam" / Path(str(seq.name)).name
+        check_out(out, args.reference)
     checkpoint = args.checkpoint or (str(default_checkpoint()) if default_checkpoint() else None)
     predictor = None
     digest = None
@@ -211,20 +295,25 @@ def _main(args) -> int:
             expect["checkpoint_sha256"] = digest
         kfs, poses, _meta = ses.load_run(Path(args.reference), expect=expect, id_offset=REFERENCE_ID_OFFSET)
         reference = (kfs, poses)
-    out = Path(args.out) if args.out else Path("runs") / "slam" / Path(str(seq.name)).name
     res = run_self_calibrated(seq, cfg, source, predictor, reference, args.max_frames, progress=not args.quiet)
     metrics = write_outputs(out, seq, res, cfg, frontend, checkpoint if predictor is not None else None,
                             args.reference, args.map, checkpoint_sha256=digest)
-    line = (f"{seq.name} [{frontend}]: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
+    st = metrics["frame_status"]
+    line = (f"{seq.name} [{frontend}]: {metrics['frames']} frames ({st['tracked']} tracked, {st['predicted']} "
+            f"predicted, {st['lost']} lost), {metrics['keyframes']} keyframes, "
             f"{metrics['fps']:.1f} fps, {metrics['tracking_failures']} tracking failures, "
             f"{metrics['loop_closures']} loop / {metrics['cross_session_closures']} cross-session closures")
     print(line)
     if metrics.get("ate_sim3") is not None:
-        print(f"ATE (Sim3) {metrics['ate_sim3']:.3f} m, ATE (SE3) {metrics['ate_se3']:.3f} m, "
+        print(f"{'' if metrics['valid'] else '(invalid run) '}ATE (Sim3) {metrics['ate_sim3']:.3f} m, ATE (SE3) {metrics['ate_se3']:.3f} m, "
               f"front end only (Sim3) {metrics['ate_sim3_frontend_only']:.3f} m, "
               f"after the pose graph (Sim3) {metrics['ate_sim3_pose_graph']:.3f} m")
     for k, v in metrics["outputs"].items():
         print(f"  {k:18s} {v}")
+    if not metrics["valid"]:
+        print(f"INVALID RUN: {metrics['invalid_reason']} (metrics.json \"valid\": false; "
+              f"the outputs are written for inspection, not as a result)", file=sys.stderr)
+        return EXIT_INVALID
     return 0
 
 

@@ -107,8 +107,10 @@ def _read_meta(run_dir: Path) -> dict:
                                f"(it holds {NPZ} and {JSON})")
     try:
         meta = json.loads(jpath.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(jpath, f"not valid JSON ({e})", "the session was not written completely; save it again")
+    if not isinstance(meta, dict):
+        raise DatasetError(jpath, f"holds a JSON {type(meta).__name__}, not a session record", "save the run again")
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise DatasetError(jpath, f"session format {meta.get('format')!r} version {meta.get('version')!r}, "
                                   f"expected {FORMAT!r} version {VERSION}", "re-run the reference sequence to save it again")
@@ -141,11 +143,24 @@ def load_run(run_dir: Path, expect: Optional[dict] = None, id_offset: int = 0
     try:
         with np.load(npath, allow_pickle=False) as z:
             arr = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise DatasetError(npath, f"cannot read the session arrays ({e})", "save the reference run again")
+    except Exception as e:  # noqa: BLE001 - a truncated zip raises BadZipFile, EOFError or zlib.error
+        raise DatasetError(npath, f"cannot read the session arrays ({type(e).__name__}: {e})",
+                           "the file is damaged or truncated: save the reference run again") from None
+    try:
+        return _keyframes(arr, meta, id_offset, npath)
+    except (KeyError, ValueError, TypeError, IndexError) as e:
+        raise DatasetError(npath, f"session arrays incomplete or inconsistent ({type(e).__name__}: {e})",
+                           "save the reference run again") from None
+
+
+def _keyframes(arr: dict[str, np.ndarray], meta: dict, id_offset: int, npath: Path
+               ) -> tuple[list[Keyframe], dict[int, np.ndarray], dict]:
+    """The keyframes and optimised poses of :func:`load_run` from the arrays of ``npath``."""
     n = int(meta["n_keyframes"])
     if arr["kf_id"].shape != (n,):
         raise DatasetError(npath, f"holds {arr['kf_id'].shape[0]} keyframes, {JSON} says {n}", "save the run again")
+    if not (np.isfinite(arr["pose"]).all() and np.isfinite(arr["T_world_cam"]).all()):
+        raise DatasetError(npath, "holds non-finite keyframe poses", "save the reference run again")
     keyframes, poses = [], {}
     for i in range(n):
         p = f"kf{i:05d}_"

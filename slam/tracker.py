@@ -475,7 +475,8 @@ class Tracker:
         if self.ref is None:
             if len(feats) < self.cfg.min_keypoints:
                 res = TrackResult(index, self.T_world_first.copy(), -1, np.eye(4), "prior", lost=True,
-                                  reason=f"{len(feats)} keypoints: waiting for a textured first frame")
+                                  reason=f"{len(feats)} keypoints: waiting for a textured first frame",
+                                  extra={"no_pose": True})  # no prior either: slam.pipeline.frame_status "lost"
                 self.results.append(res)
                 self.n_failures += 1
                 return res

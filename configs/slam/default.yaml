@@ -133,3 +133,9 @@ mapping:
   voxel: 0.1
   trunc: null                # null: 4 voxels
   max_depth: 30.0
+
+validity:                    # when a run's result is not a trajectory (slam.run metrics.json "valid")
+  min_tracked_fraction: 0.25 # fewer frames tracked by geometry than this (the rest predicted by PoseNet or the
+                             #   motion model, or lost): "valid": false and exit status 3, outputs still written.
+                             #   Garbage input (all-black frames) tracks none; a weak model on a hard run may
+                             #   track well under half and still be a result worth scoring

@@ -1,4 +1,7 @@
-"""``python -m defeat.data check``: what a sequence holds, or exactly what is missing and how to get it."""
+"""``python -m defeat.data check``: what a sequence holds, or exactly what is missing and how to get it.
+
+``check`` decodes every frame and lists each that fails to decode or differs in size (exit 1).
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,25 +10,45 @@ import sys
 from pathlib import Path
 from typing import Optional
 
+import cv2
 import numpy as np
 
+from ..cli import guarded
 from .errors import DatasetError
 from .registry import list_sequences, open_sequence, resolve_data_root
 from .sequence import Sequence
 
 
+def bad_frames(seq: Sequence) -> list[dict]:
+    """Decode every frame (decoding is otherwise lazy); one ``{frame, path, problem}`` for each that
+    fails to decode or differs in size from the sequence's resolution. Why every frame: a truncated
+    or resized frame in the middle would otherwise surface only deep into a training or SLAM run."""
+    out = []
+    want = tuple(int(x) for x in seq.size)
+    for i, path in enumerate(seq.image_paths):
+        try:
+            img = seq.image(i)
+        except (DatasetError, OSError, ValueError, cv2.error) as e:
+            out.append({"frame": i, "path": str(path), "problem": getattr(e, "problem", str(e))})
+            continue
+        if tuple(img.shape[:2]) != want:
+            out.append({"frame": i, "path": str(path),
+                        "problem": f"{img.shape[1]}x{img.shape[0]}, expected {want[1]}x{want[0]}"})
+    return out
+
+
 def validate(seq: Sequence) -> None:
-    """Decode the first and last frame (decoding is otherwise lazy) and check their size.
+    """Decode every frame and check its size.
 
     Raises:
-        DatasetError naming the file that fails to decode or has the wrong size.
+        DatasetError naming the first file that fails to decode or has the wrong size, and how many do.
     """
-    for i in sorted({0, len(seq) - 1}):
-        img = seq.image(i)
-        if img.shape[:2] != tuple(seq.size):
-            raise DatasetError(seq.image_paths[i], f"frame {i} is {img.shape[1]}x{img.shape[0]}, "
-                               f"expected {seq.size[1]}x{seq.size[0]} like frame 0",
-                               "all frames of a sequence must have one resolution")
+    bad = bad_frames(seq)
+    if bad:
+        first = bad[0]
+        raise DatasetError(first["path"], f"{len(bad)} of {len(seq)} frames fail to decode or differ in size; "
+                           f"first: frame {first['frame']}: {first['problem']}",
+                           "re-extract or re-download those frames (all frames of a sequence must have one resolution)")
 
 
 def summarize(seq: Sequence) -> dict:
@@ -53,21 +76,30 @@ def check(name: str, data_root: Optional[str | Path] = None, decode: bool = True
     root = resolve_data_root(data_root)
     try:
         seq = open_sequence(name, root)
-        if decode:
-            validate(seq)
     except DatasetError as e:
         return {"ok": False, "sequence": name, "data_root": str(root), "problem": e.problem,
                 "looked_at": str(e.path), "how_to_get": e.hint}
+    bad = bad_frames(seq) if decode else []
+    if bad:
+        return {"ok": False, "sequence": name, "data_root": str(root), "frames": len(seq),
+                "problem": f"{len(bad)} of {len(seq)} frames fail to decode or differ in size",
+                "looked_at": bad[0]["path"], "bad_frames": bad,
+                "how_to_get": "re-extract or re-download those frames (all frames of a sequence share one resolution)"}
     out = summarize(seq)
     out["data_root"] = str(root)
     return out
 
 
-def format_report(rep: dict) -> str:
+def format_report(rep: dict, max_frames: int = 20) -> str:
     if not rep["ok"]:
-        return (f"{rep['sequence']}: MISSING OR BROKEN\n  problem:    {rep['problem']}\n"
+        text = (f"{rep['sequence']}: MISSING OR BROKEN\n  problem:    {rep['problem']}\n"
                 f"  looked at:  {rep['looked_at']}\n  data root:  {rep['data_root']}\n"
                 f"  how to fix: {rep['how_to_get'] or '-'}")
+        bad = rep.get("bad_frames", [])
+        lines = [f"    frame {b['frame']}: {b['path']}: {b['problem']}" for b in bad[:max_frames]]
+        if len(bad) > max_frames:
+            lines.append(f"    ... and {len(bad) - max_frames} more (--json lists all)")
+        return "\n".join([text] + (["  bad frames:"] + lines if lines else []))
     k = rep["intrinsics"]
     gt = [g for g, present in rep["ground_truth"].items() if present]
     lines = [f"{rep['sequence']}: OK ({rep['root']})",
@@ -88,9 +120,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     p_check.add_argument("--data-root", default=None,
                          help="dataset folder (default: $DEFEAT_DATA_ROOT, then data_root of configs/sequences.yaml)")
     p_check.add_argument("--json", action="store_true", help="print one JSON object")
-    p_check.add_argument("--no-decode", action="store_true", help="skip decoding the first and last frame")
+    p_check.add_argument("--no-decode", action="store_true", help="skip decoding every frame")
     sub.add_parser("list", help="list registered sequence names")
     args = parser.parse_args(argv)
+    return guarded(lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> int:
     if args.command == "list":
         print("\n".join(list_sequences()))
         return 0

@@ -6,11 +6,14 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import EvalInputError
+from ..cli import check_out_file, guarded, nonneg_float, positive_float
 from .align import ALIGN_MODES
 from .decompose import decompose
 from .evaluate import FORMATS, METRIC_KEYS, evaluate_files
 from .plot import plot_trajectories
+
+
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,9 +24,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=FORMATS, default="auto",
                    help="file format (default: from the extension / column count)")
     p.add_argument("--align", choices=ALIGN_MODES, default="sim3", help="alignment (default sim3)")
-    p.add_argument("--delta", type=float, default=1.0, help="RPE step (default 1)")
+    p.add_argument("--delta", type=positive_float, default=1.0,
+                   help="RPE step, > 0 (default 1; a whole number with --delta-unit frames)")
     p.add_argument("--delta-unit", choices=("frames", "m"), default="frames", help="unit of --delta")
-    p.add_argument("--max-diff", type=float, default=0.01, help="max timestamp difference, seconds")
+    p.add_argument("--max-diff", type=nonneg_float, default=0.01, help="max timestamp difference, seconds (>= 0)")
+    p.add_argument("--allow-duplicate-stamps", action="store_true",
+                   help="keep TUM/EuRoC rows that repeat a timestamp (each matched on its own, as evo does); "
+                        "refused by default")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", default=None, help="write a PNG of the trajectories here")
     p.add_argument("--decompose", action="store_true",
@@ -34,12 +41,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        res = evaluate_files(args.gt, args.est, args.format, args.align, args.delta, args.delta_unit,
-                             args.max_diff)
-    except EvalInputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _main(args))
+
+
+def _main(args: argparse.Namespace) -> int:
+    if args.delta_unit == "frames" and args.delta != int(args.delta):
+        raise ValueError(f"--delta {args.delta:g} with --delta-unit frames: give a whole number of frames")
+    if args.plot:  # before any work
+        check_out_file(args.plot, "--plot")
+        if Path(args.plot).suffix.lower() not in PLOT_SUFFIXES:
+            raise ValueError(f"--plot {args.plot}: give a file ending in {', '.join(PLOT_SUFFIXES)}")
+    res = evaluate_files(args.gt, args.est, args.format, args.align, args.delta, args.delta_unit,
+                         args.max_diff, args.allow_duplicate_stamps)
     if args.plot:
         plot_trajectories(res.gt, res.est_aligned, args.plot, title=f"{Path(args.est).name} ({args.align})",
                           errors=res.ate)

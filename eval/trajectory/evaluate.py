@@ -98,27 +98,31 @@ def detect_format(path: str | Path) -> str:
         return "euroc"
     if not path.is_file():
         raise EvalInputError(path, "trajectory file not found", "check the path")
-    with open(path, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if line.strip() and not line.lstrip().startswith("#"):
-                n = len(line.split())
-                if n == 8:
-                    return "tum"
-                if n in (12, 13):
-                    return "kitti"
-                raise EvalInputError(path, f"line {lineno} has {n} columns, expected 8 (TUM) or 12/13 "
-                                     "(KITTI)", "pass --format to say which format it is")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for lineno, line in enumerate(fh, start=1):
+                if line.strip() and not line.lstrip().startswith("#"):
+                    n = len(line.split())
+                    if n == 8:
+                        return "tum"
+                    if n in (12, 13):
+                        return "kitti"
+                    raise EvalInputError(path, f"line {lineno} has {n} columns, expected 8 (TUM) or 12/13 "
+                                         "(KITTI)", "pass --format to say which format it is")
+    except UnicodeDecodeError:
+        raise EvalInputError(path, "not a text file (undecodable bytes)") from None
     raise EvalInputError(path, "no poses in file")
 
 
-def load_pair(gt_path: str | Path, est_path: str | Path, fmt: str = "auto", max_diff: float = 0.01
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def load_pair(gt_path: str | Path, est_path: str | Path, fmt: str = "auto", max_diff: float = 0.01,
+              allow_duplicate_stamps: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Read ground truth and estimate files into `(gt, est, frame_ids)` for `evaluate`.
 
     KITTI: the full ground truth, the estimate and its frame indices (None when
     the file has none, in which case the lengths must agree). TUM / EuRoC (the
     EuRoC ground truth is csv, the estimate TUM or csv): associated by
-    timestamp, both cut to the matched pairs, frame_ids None.
+    timestamp, both cut to the matched pairs, frame_ids None. Repeated timestamps are refused
+    unless ``allow_duplicate_stamps`` (eval.trajectory.io).
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
@@ -140,8 +144,9 @@ def load_pair(gt_path: str | Path, est_path: str | Path, fmt: str = "auto", max_
             raise EvalInputError(est_path, f"frame {est_ids[np.argmax(missing)]} has no ground truth "
                                  f"in {gt_path} ({len(gt)} frames)")
         return gt, est, pos
-    gt_stamps, gt = read_euroc(gt_path) if gt_fmt == "euroc" else read_tum(gt_path)
-    est_stamps, est = read_euroc(est_path) if Path(est_path).suffix.lower() == ".csv" else read_tum(est_path)
+    dup = allow_duplicate_stamps
+    gt_stamps, gt = read_euroc(gt_path, dup) if gt_fmt == "euroc" else read_tum(gt_path, dup)
+    est_stamps, est = read_euroc(est_path, dup) if Path(est_path).suffix.lower() == ".csv" else read_tum(est_path, dup)
     try:
         i_gt, i_est = associate(gt_stamps, est_stamps, max_diff)
     except EvalInputError as err:
@@ -150,7 +155,8 @@ def load_pair(gt_path: str | Path, est_path: str | Path, fmt: str = "auto", max_
 
 
 def evaluate_files(gt_path: str | Path, est_path: str | Path, fmt: str = "auto", align: str = "sim3",
-                   delta: float = 1, delta_unit: str = "frames", max_diff: float = 0.01) -> TrajectoryResult:
+                   delta: float = 1, delta_unit: str = "frames", max_diff: float = 0.01,
+                   allow_duplicate_stamps: bool = False) -> TrajectoryResult:
     """Read, associate and score two trajectory files."""
-    gt, est, ids = load_pair(gt_path, est_path, fmt, max_diff)
+    gt, est, ids = load_pair(gt_path, est_path, fmt, max_diff, allow_duplicate_stamps)
     return evaluate_detailed(gt, est, align, delta, delta_unit, ids)

@@ -52,7 +52,9 @@ def _evo_pair(gt: Path, est: Path, fmt: str):
 
 @functools.lru_cache(maxsize=None)
 def _load(name: str):
-    return load_pair(*CASES[name])
+    # evo's own files repeat a few timestamps (V102.txt, fr2_desk_groundtruth.txt) and evo keeps each
+    # row: the comparison needs the same rows, so the repeats are allowed here (refused by default)
+    return load_pair(*CASES[name], allow_duplicate_stamps=True)
 
 
 def _evo_numbers(ref, est, align: str, delta: float, unit: str, rotation: bool = True) -> dict:

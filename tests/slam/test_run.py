@@ -40,6 +40,11 @@ def test_end_to_end_outputs(orb_run):
                 "tracking_failures", "config", "checkpoint", "version"):
         assert key in m
     assert m["config"]["frontend"]["kind"] == "orb"
+    # which frames the pose rests on, and over which frames the metrics ran
+    assert m["valid"] is True and m["invalid_reason"] is None and m["generator"] == "slam.run"
+    assert sum(m["frame_status"].values()) == 12 and m["tracked_fraction"] >= 0.5
+    assert m["frame_status"]["tracked"] == 12 - len(m["frames_predicted"]) - len(m["frames_lost"])
+    assert "all 12 frames" in m["metrics_over"] and np.isfinite(m["ate_sim3_tracked_only"])
 
 
 def test_reference_with_other_frontend_is_a_clear_error(orb_run, tmp_path, capsys):
@@ -74,6 +79,7 @@ def test_corrupt_frame_is_skipped_with_warning(tmp_path, caplog):
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 10 and len(m["skipped_frames"]) == 1 and "000005.png" in m["skipped_frames"][0]
+    assert 5 in m["frames_lost"]  # an unreadable frame has no pose estimate of its own
     assert "000005.png" in caplog.text
     assert len((out / "trajectory.tum.txt").read_text().splitlines()) == 10
 

@@ -4,29 +4,31 @@
 0 = no surface), ``DIR/poses.txt`` (12 numbers per row: T_world_cam, row-major 3 x 4),
 ``DIR/calib.txt`` (``P2:`` = [K | 0]), ``DIR/times.txt`` (seconds) and ``DIR/meta.json``.
 A generation writes into a temporary sibling folder and renames it into place, so an
-interrupted run never leaves a half-written cache behind.
+interrupted run never leaves a half-written cache behind. It replaces only an earlier render (a
+folder whose meta.json names this generator and which holds nothing else): a folder with any
+other content, or a file, is refused before rendering.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from ...cli import check_writable_dir, foreign_entries, refuse_foreign, replace_dir, staged_dir
 from ..errors import DatasetError
 from ..sequence import Sequence
 from .render import develop, lighting_for, make_scene, render_frame
 from .route import CAMERA_HEIGHT, FPS
 from .world import camera_path, town_of
 
+GENERATOR = "defeat.data.synthetic"
 GENERATOR_VERSION = "1.0"
+RENDER_ENTRIES = ("image_2", "depth", "poses.txt", "calib.txt", "times.txt")  # beside meta.json
 CONDITIONS = ("day", "night")
 _DEFAULTS = {
     # The night run drives the same loop, starting further on and off the day's lane line.
@@ -54,20 +56,34 @@ def resolve_options(condition: str, options: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"unknown synthetic option(s) {sorted(unknown)}; known: {sorted(out)}")
     for k, v in options.items():
         out[k] = type(out[k])(v)
-    if out["speed_mps"] <= 0 or not 0.0 <= out["motion_blur"] <= 1.0 or out["noise"] < 0:
-        raise ValueError(f"need speed_mps > 0, 0 <= motion_blur <= 1, noise >= 0; got {out}")
+    finite = all(np.isfinite(v) for v in out.values() if isinstance(v, float))
+    if not finite or out["speed_mps"] <= 0 or not 0.0 <= out["motion_blur"] <= 1.0 or out["noise"] < 0:
+        raise ValueError(f"need finite options with speed_mps > 0, 0 <= motion_blur <= 1, noise >= 0; got {out}")
     return out
 
 
-def _check_args(frames: int, size: tuple[int, int]) -> tuple[int, tuple[int, int]]:
+def _check_args(frames: int, size: tuple[int, int], seed: int = 0) -> tuple[int, tuple[int, int]]:
     H, W = (int(x) for x in size)
     if int(frames) < 1 or H < 8 or W < 8:
         raise ValueError(f"need frames >= 1 and size >= (8, 8); got frames={frames}, size={size}")
+    if int(seed) < 0:  # numpy's generators take no negative seeds
+        raise ValueError(f"need seed >= 0, got {seed}")
     return int(frames), (H, W)
 
 
+def foreign_files(out_dir: Path) -> list[str]:
+    """Entries of ``out_dir`` that are not part of an earlier render ([]: safe to replace)."""
+    return foreign_entries(out_dir, "meta.json", RENDER_ENTRIES, generator=GENERATOR)
+
+
+def check_out(out_dir: Path) -> None:
+    """Before rendering: ``out_dir`` must be writable and new, empty or an earlier render."""
+    check_writable_dir(out_dir)
+    refuse_foreign(Path(out_dir), foreign_files(out_dir), GENERATOR)
+
+
 def _meta(frames: int, condition: str, seed: int, size: tuple[int, int], opts: dict) -> dict:
-    return {"generator": "defeat.data.synthetic", "version": GENERATOR_VERSION, "seed": int(seed),
+    return {"generator": GENERATOR, "version": GENERATOR_VERSION, "seed": int(seed),
             "condition": condition, "frames": frames, "size": list(size), "fps": FPS,
             "camera_height_m": CAMERA_HEIGHT, "options": opts,
             "world_frame": "gravity-aligned, y down; origin = first camera of the default run (zero offsets)"}
@@ -86,29 +102,22 @@ def generate(out_dir: Path, frames: int = 300, condition: str = "day", seed: int
     ``start_offset_m`` (metres further along the loop), ``lateral_offset_m`` (metres to
     the left of the lane centre), ``glare``, ``motion_blur`` (fraction of the frame
     interval the shutter is open; renders 3 sub-frames) and ``noise`` (sensor noise scale).
-    An existing ``out_dir`` is replaced. Returns ``out_dir``.
+    An existing ``out_dir`` is replaced if it is empty or an earlier render; anything else is
+    refused (``UsageError``, a ValueError) before rendering. Returns ``out_dir``.
     """
-    frames, size = _check_args(frames, size)
+    frames, size = _check_args(frames, size, seed)
     opts = resolve_options(condition, options)
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    check_out(out_dir)
+    with staged_dir(out_dir) as tmp:
         _render_into(tmp, frames, condition, int(seed), size, opts, progress)
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(out_dir, old)
-            shutil.rmtree(old, ignore_errors=True)
-        os.replace(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        replace_dir(tmp, out_dir, lambda: foreign_files(out_dir), GENERATOR)
     return out_dir
 
 
 def _render_into(root: Path, frames: int, condition: str, seed: int, size: tuple[int, int],
                  opts: dict, progress: bool) -> None:
-    (root / "image_2").mkdir(parents=True)
+    (root / "image_2").mkdir(parents=True, exist_ok=True)
     (root / "depth").mkdir()
     town = town_of(seed)
     scene = make_scene(town)
@@ -150,7 +159,7 @@ def cache_name(frames: int, condition: str, seed: int, size: tuple[int, int], op
 def ensure_synthetic(cache_root: Path, frames: int = 300, condition: str = "day", seed: int = 0,
                      size: tuple[int, int] = (192, 640), *, progress: bool = False, **options: Any) -> Path:
     """The cached sequence folder for these parameters, generating it on first use."""
-    frames, size = _check_args(frames, size)
+    frames, size = _check_args(frames, size, seed)
     opts = resolve_options(condition, options)
     out = Path(cache_root) / cache_name(frames, condition, int(seed), size, opts)
     expected = json.loads(json.dumps(_meta(frames, condition, int(seed), size, opts)))
