@@ -30,7 +30,6 @@ for name, cond in (("synthetic_day_town2", "day"), ("synthetic_night_town2", "ni
     (dst / "times.txt").write_text("".join(f"{i / 10:.6e}\n" for i in range(60)))
     print(f"{dst}: 60 frames of {name}")
 PYEOF
-  grep -qx "/$DATA/" .git/info/exclude 2>/dev/null || echo "/$DATA/" >> .git/info/exclude
   exit 0
 fi
 
