@@ -41,7 +41,7 @@ from .config import ConfigError
 from .data.errors import DatasetError
 from .data.registry import open_sequence
 from .data.sequence import Sequence, scale_intrinsics
-from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth
+from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth, pixel_grid
 from .losses.photometric import psi
 from .predict import DeFeatPredictor
 
@@ -90,8 +90,7 @@ def gt_matches(depth_a: torch.Tensor, depth_b: torch.Tensor, K: torch.Tensor, T_
     vi = pix[:, 1].round().clamp(0, H - 1).long()
     d_b = depth_b.double()[vi, ui]
     keep = valid & (d_b > 0) & ((z - d_b).abs() <= occlusion_tol * d_b)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    src = torch.stack([u.reshape(-1), v.reshape(-1)], 1)
+    src = pixel_grid(1, H, W, dtype=torch.float64).reshape(-1, 2)
     return src[keep], pix[keep]
 
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..geometry import pixel_grid
+
 
 @dataclass(frozen=True)
 class NightStyle:
@@ -41,7 +43,7 @@ def _u(g: torch.Generator, shape: tuple[int, ...], lo: float, hi: float) -> torc
 
 def _falloff(B: int, H: int, W: int, g: torch.Generator, floor: tuple[float, float]) -> torch.Tensor:
     """(B, 1, H, W) headlight pattern: bright ellipse low in the image, fading to a floor."""
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    u, v = pixel_grid(1, H, W)[0].unbind(-1)
     u0 = W * _u(g, (B, 1, 1), 0.3, 0.7)
     v0 = H * _u(g, (B, 1, 1), 0.6, 1.1)
     su = W * _u(g, (B, 1, 1), 0.25, 0.8)
@@ -53,7 +55,7 @@ def _falloff(B: int, H: int, W: int, g: torch.Generator, floor: tuple[float, flo
 
 def _glare(B: int, H: int, W: int, g: torch.Generator, n_max: int, amp: tuple[float, float]) -> torch.Tensor:
     """(B, 1, H, W) sum of up to ``n_max`` Gaussian glare blobs (street lamps, oncoming lights)."""
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    u, v = pixel_grid(1, H, W)[0].unbind(-1)
     count = torch.randint(0, n_max + 1, (B, 1, 1, 1), generator=g)
     uc, vc = W * torch.rand((B, n_max, 1, 1), generator=g), H * _u(g, (B, n_max, 1, 1), 0.0, 0.6)
     r = W * _u(g, (B, n_max, 1, 1), 0.005, 0.03)
