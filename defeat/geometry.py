@@ -91,6 +91,21 @@ def pose_vec_to_mat(axisangle: torch.Tensor, translation: torch.Tensor) -> torch
     return torch.cat([top, bottom], dim=1)
 
 
+def invert_transform(T: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid transforms in closed form, ``[R^T, -R^T t; 0 1]`` (differentiable).
+
+    Args:
+        T: (B, 4, 4) rigid transforms (R orthonormal).
+    Returns:
+        (B, 4, 4) their inverses, same dtype.
+    """
+    if T.shape[-2:] != (4, 4):
+        raise ValueError(f"expected (B, 4, 4) transforms, got {tuple(T.shape)}")
+    Rt = T[:, :3, :3].transpose(1, 2)
+    t = -Rt @ T[:, :3, 3:]
+    return torch.cat([torch.cat([Rt, t], dim=2), T[:, 3:, :]], dim=1)
+
+
 def scale_K(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """Intrinsics of an image resized by factors ``(sx, sy)`` (new size = old size * s).
 

@@ -11,7 +11,7 @@ from torch import nn
 
 from .config import DEFAULTS
 from .data.night_style import NightStyle, night_style
-from .geometry import pose_vec_to_mat
+from .geometry import invert_transform, pose_vec_to_mat
 from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
 from .losses.objective import LossConfig, defeat_objective
@@ -79,11 +79,14 @@ class DeFeatModel(nn.Module):
         frames = {k: images[:, i] for i, k in enumerate((-1, 0, 1))}
         inputs = {k: net_in[:, i] for i, k in enumerate((-1, 0, 1))}
         disps = self.nets["disp"](inputs[0])
-        # Both support poses in one PoseNet call: batch (t -> t-1) and (t -> t+1) together.
-        src = torch.cat([inputs[0], inputs[0]])
-        dst = torch.cat([inputs[-1], inputs[1]])
+        # Both support poses in one PoseNet call, each pair in temporal order (t-1 -> t, t -> t+1), as
+        # monodepth2 and the official code do; T_{t-1}_t is the inverse of the first. Fed (t, t-1)
+        # instead, an untrained PoseNet cannot tell the two directions apart, their gradients cancel,
+        # and it never learns forward motion (depth and pose then stay degenerate).
+        src = torch.cat([inputs[-1], inputs[0]])
+        dst = torch.cat([inputs[0], inputs[1]])
         T = self.pose(src, dst)
-        poses = {-1: T[:B], 1: T[B:]}
+        poses = {-1: invert_transform(T[:B]), 1: T[B:]}
         feats, warped = None, None
         lc = self.loss_cfg
         known = self.use_features and lc.known_warp_weight > 0

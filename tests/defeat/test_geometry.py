@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from defeat.geometry import (axis_angle_to_matrix, backproject, bilinear_sample, correspondence_map,
-                             disp_to_depth, pixel_grid, pixels_to_grid, pose_vec_to_mat, project,
+                             disp_to_depth, invert_transform, pixel_grid, pixels_to_grid, pose_vec_to_mat, project,
                              scale_K)
 
 D64 = torch.float64
@@ -72,6 +72,17 @@ def test_pose_vec_to_mat_structure_and_gradcheck():
     assert torch.autograd.gradcheck(pose_vec_to_mat, (aa, t))
     with pytest.raises(ValueError):
         pose_vec_to_mat(aa, t[:, :2])
+
+
+def test_invert_transform_matches_numpy_inverse_and_gradcheck():
+    T = _pose(3, seed=4, rot=0.8, trans=2.0)
+    inv = invert_transform(T)
+    np.testing.assert_allclose(inv.numpy(), np.linalg.inv(T.numpy()), atol=1e-12)
+    aa = (0.3 * torch.randn(2, 3, dtype=D64)).requires_grad_()
+    t = torch.randn(2, 3, dtype=D64).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: invert_transform(pose_vec_to_mat(a, b)), (aa, t))
+    with pytest.raises(ValueError):
+        invert_transform(T[:, :3])
 
 
 # ---------------------------------------------------------------- intrinsics

@@ -1,4 +1,4 @@
-"""DeFeatModel's optional terms: known-warp positives and the feature-warp warm-up."""
+"""DeFeatModel's forward pass: PoseNet's input order, known-warp positives and the feature-warp warm-up."""
 from __future__ import annotations
 
 import pytest
@@ -50,3 +50,32 @@ def test_feature_warp_counts_only_after_the_warm_up():
     assert early["feat_warp"] > 0 and torch.allclose(early["feat_warp"], late["feat_warp"])
     assert early["loss"].item() == pytest.approx((early["photo"] + early["smooth"] + early["contrastive"]).item(), rel=1e-6)
     assert late["loss"].item() == pytest.approx((early["loss"] + late["feat_warp"]).item(), rel=1e-6)
+
+
+def test_posenet_sees_both_pairs_in_temporal_order():
+    # monodepth2 / official DeFeat: PoseNet reads (t-1, t) and (t, t+1); T_{t-1}_t is the first one inverted.
+    images, K = _batch()
+    m = _model()
+    seen = []
+    m.nets["pose"].register_forward_hook(lambda mod, args, out: seen.append((args, out)))
+    captured = {}
+    import defeat.model as model_module
+    objective = model_module.defeat_objective
+
+    def spy(frames, disps, poses, *rest, **kw):
+        captured.update(poses)
+        return objective(frames, disps, poses, *rest, **kw)
+
+    model_module.defeat_objective = spy
+    try:
+        m(images, K, generator=torch.Generator().manual_seed(1))
+    finally:
+        model_module.defeat_objective = objective
+    (src, dst), (aa, t) = seen[0]
+    B = images.shape[0]
+    assert torch.equal(src[:B], images[:, 0]) and torch.equal(dst[:B], images[:, 1])
+    assert torch.equal(src[B:], images[:, 1]) and torch.equal(dst[B:], images[:, 2])
+    from defeat.geometry import pose_vec_to_mat
+    T = pose_vec_to_mat(aa, t).detach()
+    torch.testing.assert_close(captured[1].detach(), T[B:])
+    torch.testing.assert_close(captured[-1].detach(), torch.linalg.inv(T[:B]), atol=1e-6, rtol=1e-5)
