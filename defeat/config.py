@@ -24,6 +24,11 @@ DEFAULTS: dict[str, Any] = {
         "stride": 1,                 # use every n-th frame of each sequence
         "flip": True,                # horizontal flip augmentation
         "color_jitter": 0.2,         # brightness/contrast/saturation jitter on the network inputs
+        # Curriculum: the first warmup_steps batches come only from these sequences (a subset of
+        # `sequences`). From scratch, depth and pose bootstrap each other from a flat, motionless start;
+        # mixed with night frames that start is far slower, so a run may learn on day frames first.
+        "warmup_sequences": [],
+        "warmup_steps": 0,
     },
     "model": {
         "num_layers": 18,
@@ -152,6 +157,12 @@ def validate(cfg: dict) -> dict:
     h, w = out["data"]["size"]
     if h % 32 or w % 32:
         raise ConfigError(f"config key 'data.size' must be divisible by 32, got {out['data']['size']}")
+    d = out["data"]
+    stray = [n for n in d["warmup_sequences"] if n not in d["sequences"]]
+    if stray:
+        raise ConfigError(f"config key 'data.warmup_sequences' names {stray}, which are not in data.sequences")
+    if d["warmup_steps"] < 0 or (d["warmup_steps"] > 0 and not d["warmup_sequences"]):
+        raise ConfigError("config key 'data.warmup_steps' must be >= 0, and > 0 needs data.warmup_sequences")
     xd = out["cross_domain"]
     if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")

@@ -53,6 +53,18 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
     return TripletSet(seqs, tuple(d["size"]), d["frame_gap"])
 
 
+def warmup_pool(cfg: dict, data: TripletSet | None) -> list[int] | None:
+    """Triplet ids of ``data.warmup_sequences`` (None when there is no warm-up)."""
+    d = cfg["data"]
+    if data is None or not d["warmup_steps"]:
+        return None
+    keep = {i for i, name in enumerate(d["sequences"]) if name in set(d["warmup_sequences"])}
+    pool = [j for j, (s, _) in enumerate(data.index) if s in keep]
+    if not pool:
+        raise ValueError(f"data.warmup_sequences {d['warmup_sequences']} give no training triplets")
+    return pool
+
+
 def build_cross(cfg: dict, data_root: str | None) -> AlignedPairs | None:
     """Aligned pairs of the configured ``cross_domain.runs``, or None when the term is off."""
     from .data.registry import open_sequence
@@ -88,6 +100,7 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=step_size, gamma=t["lr_decay"])
         self.step = 0
         self.bad_steps = 0
+        self.warmup_pool = warmup_pool(cfg, data)
 
     # -- checkpoints -------------------------------------------------------------------
     def checkpoint(self) -> dict:
@@ -123,10 +136,18 @@ class Trainer:
         self.bad_steps = int(ck["extra"].get("bad_steps", 0))
 
     # -- one step ----------------------------------------------------------------------
+    def batch_ids(self, step: int) -> list[int]:
+        """Triplet ids of the global batch of ``step`` (only warm-up sequences before data.warmup_steps)."""
+        B, seed = self.cfg["train"]["batch_size"] * self.world, self.cfg["seed"]
+        pool = self.warmup_pool if step < self.cfg["data"]["warmup_steps"] else None
+        if pool is None:
+            return batch_indices(len(self.data), B, step, seed)
+        return [pool[j] for j in batch_indices(len(pool), B, step, seed)]
+
     def batch(self, step: int) -> dict[str, torch.Tensor]:
         """This rank's share of the global batch of ``step`` (a pure function of seed and step)."""
         B, seed = self.cfg["train"]["batch_size"], self.cfg["seed"]
-        ids = batch_indices(len(self.data), B * self.world, step, seed)
+        ids = self.batch_ids(step)
         flips = torch.rand(B * self.world, generator=step_generator(seed, step, 1)) < 0.5
         mine = slice(self.rank * B, (self.rank + 1) * B)
         flip = flips[mine] if self.cfg["data"]["flip"] else None

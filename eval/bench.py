@@ -16,7 +16,7 @@ Sections (all but multisession by default):
             FeatNet's positional-code diagnostics by day and night (``defeat.diagnose``: positional share
             of the descriptor variance, true match beating the same pixel, the L_F argmin scale) and
             F-matrix inliers of real RobotCar day/night pairs, same vs other place (``slam.pair_check``);
-  multisession (only when asked: ``--sections multisession``, ~40 min on 2 cores) per RANSAC seed
+  multisession (only when asked, it is the slowest: ``--sections multisession``) per RANSAC seed
             (``slam_seeds``), the synthetic night run alone and against that seed's day run: ATE, closures.
 
 `eval` imports neither `defeat` nor `slam`: everything runs through their CLIs and their files.

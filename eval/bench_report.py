@@ -34,8 +34,9 @@ def speed_rows(s: dict) -> list[dict]:
     for name, v in s.get("slam_defeat", {}).items():
         out.append(row("speed", f"SLAM end to end, defeat, {name}", "frames/s", v["fps"]))
         ratio = s.get("slam_over_nets", {}).get(name)
-        out.append(row("speed", f"SLAM / bare forward, {name}", "ratio", ratio,
-                       "" if ratio is not None else "working size differs from the network size"))
+        size = "x".join(str(x) for x in v.get("working_size") or s.get("nets_size") or [])
+        out.append(row("speed", f"SLAM / bare forward at {size}, {name}", "ratio", ratio,
+                       "" if ratio is not None else "no bare timing at this working size"))
     p = s.get("profile", {})
     tb = p.get("train_batch", "?")
     out += [row("speed", f"training step (batch {tb})", "s", s.get("train_step_s")),

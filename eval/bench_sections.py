@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_runner import REPO, Runner, StepError, ensure_synthetic, parse_json_stdout
+from .bench_runner import REPO, Runner, StepError, SyntheticGT, ensure_synthetic, parse_json_stdout
 from .reference_vo import ReferenceVOConfig, evaluate_reference
 
 FRONTENDS = ("defeat", "orb", "sift", "xfeat", "posenet")  # xfeat: slam.run needs the [xfeat] extra
@@ -33,7 +33,7 @@ class BenchConfig:
     synth_size: tuple[int, int] = (192, 640)
     kitti_frames: int | None = None       # None: all frames of the shared excerpt
     long_frames: int = 1100
-    long_probes: tuple[int, int] = (100, 1000)
+    long_probes: tuple[int, int] = (200, 850)  # early probe; first frame the late one (same place, later lap) may be
     long_window: int = 10                 # frames either side of a probe (median)
     feature_pairs: int = 20               # per pair kind
     feature_points: int = 2000            # ground-truth matches sampled per pair
@@ -52,7 +52,7 @@ class BenchConfig:
     def preset(cls, quick: bool) -> "BenchConfig":
         if not quick:
             return cls()
-        return cls(quick=True, synth_frames=40, kitti_frames=40, long_frames=130, long_probes=(20, 110),
+        return cls(quick=True, synth_frames=40, kitti_frames=40, long_frames=360, long_probes=(20, 200),
                    feature_pairs=4, feature_points=800, diag_frames=12, profile_repeats=3, profile_warmup=1)
 
 
@@ -162,12 +162,15 @@ def _accuracy_entry(m: dict) -> dict:
 
 
 # -- sections ----------------------------------------------------------------------------------
-def section_profile(ctx: BenchContext) -> dict:
-    """Bare network speed and training-step cost (``python -m defeat.profile --json``)."""
+def section_profile(ctx: BenchContext, size: list[int] | None = None) -> dict:
+    """Bare network speed and training-step cost (``python -m defeat.profile --json``); with ``size``
+    (h, w), the forward passes alone at that size (no training step)."""
     ck = ctx.need_checkpoint()
-    text = ctx.runner.module("defeat.profile", ["--checkpoint", ck, "--json", "--repeats", ctx.cfg.profile_repeats,
-                                                 "--warmup", ctx.cfg.profile_warmup, "--batch", ctx.cfg.profile_batch],
-                             log="profile")
+    args = ["--checkpoint", ck, "--json", "--repeats", ctx.cfg.profile_repeats,
+            "--warmup", ctx.cfg.profile_warmup, "--batch", ctx.cfg.profile_batch]
+    if size is not None:
+        args += ["--size", f"{size[0]}x{size[1]}", "--no-train"]
+    text = ctx.runner.module("defeat.profile", args, log="profile" if size is None else f"profile_{size[0]}x{size[1]}")
     res = parse_json_stdout(text, "defeat.profile")
     res.pop("config", None)
     return res
@@ -250,8 +253,14 @@ def guarded_sequences(ctx: BenchContext) -> dict:
     return out
 
 
-def section_speed(ctx: BenchContext, profile: dict, accuracy: dict) -> dict:
-    """SLAM end-to-end frames/s against the bare networks at the same resolution, and the training step."""
+def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=None) -> dict:
+    """SLAM end-to-end frames/s against the bare networks at the same resolution, and the training step.
+
+    ``bare_fps(size)`` times the bare forward at another (h, w) (default: ``defeat.profile --size``).
+    """
+    if bare_fps is None:
+        def bare_fps(size):
+            return section_profile(ctx, list(size)).get("forward", {}).get("all_nets_fps")
     res: dict = {"profile": profile}
     fwd, train = profile.get("forward", {}), profile.get("train", {})
     res["nets_fps"] = fwd.get("all_nets_fps")
@@ -264,9 +273,19 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict) -> dict:
         if m.get("fps"):
             slam[name] = {"fps": m["fps"], "working_size": m.get("working_size")}
     res["slam_defeat"] = slam
-    if res["nets_fps"]:
-        res["slam_over_nets"] = {k: v["fps"] / res["nets_fps"] for k, v in slam.items()
-                                 if v.get("working_size") in (None, res["nets_size"])}
+    # Each SLAM run is compared with the bare networks at its own working size (the networks may run at
+    # another size than they were trained at), timed once per distinct size.
+    bare = {tuple(res["nets_size"] or ()): res["nets_fps"]}
+    for v in slam.values():
+        size = tuple(v.get("working_size") or res["nets_size"] or ())
+        if size and size not in bare:
+            bare[size] = bare_fps(size)
+    res["bare_fps_at"] = {"x".join(map(str, k)): f for k, f in bare.items() if k}
+    res["slam_over_nets"] = {}
+    for k, v in slam.items():
+        f = bare.get(tuple(v.get("working_size") or res["nets_size"] or ()))
+        if f:
+            res["slam_over_nets"][k] = v["fps"] / f
     return res
 
 
@@ -280,6 +299,28 @@ def probe_costs(frame_seconds: list[float], probes: tuple[int, ...], window: int
             raise ValueError(f"per-frame times cover {len(t)} frames, the probe needs frame {p}")
         out[str(p)] = float(np.median(t[lo:hi]))
     return out
+
+
+def same_place_probe(positions: np.ndarray, early: int, late_from: int, window: int) -> int:
+    """The 1-based frame at or after ``late_from`` (a later lap) nearest in position to frame ``early``.
+
+    Comparing the per-frame cost at one place on two laps measures growth with the map, not the
+    scene (a busy crossing costs more than a straight street whatever the map's size).
+
+    Args:
+        positions: (N, 3) camera centres, frame i at row i - 1.
+        early: 1-based probe frame of the first lap.
+        late_from: the first 1-based frame that may serve as the late probe.
+        window: the late probe keeps this many frames after it inside the sequence.
+    """
+    n = len(positions)
+    last = n - window
+    if not 1 <= early <= n or late_from > last:
+        raise ValueError(f"a drive of {n} frames has no frame in [{late_from}, {last}] for the late probe "
+                         f"(early probe {early}, window {window}); drive longer")
+    cand = np.arange(late_from, last + 1)
+    d = np.linalg.norm(positions[cand - 1] - positions[early - 1], axis=1)
+    return int(cand[int(np.argmin(d))])
 
 
 def section_long(ctx: BenchContext, size: tuple[int, int] | None) -> dict:
@@ -299,9 +340,14 @@ def section_long(ctx: BenchContext, size: tuple[int, int] | None) -> dict:
         res["missing"] = ("slam.run wrote no per-frame times (expected metrics.json 'frame_seconds': "
                           "one wall-clock duration per processed frame)")
         return res
-    cost = probe_costs(m["frame_seconds"], ctx.cfg.long_probes, ctx.cfg.long_window)
+    early, late_from = ctx.cfg.long_probes
+    centres = SyntheticGT.read(folder).poses[:, :3, 3]
+    late = same_place_probe(centres, early, late_from, ctx.cfg.long_window)
+    res["probes"] = [early, late]
+    res["probe_distance_m"] = float(np.linalg.norm(centres[late - 1] - centres[early - 1]))
+    cost = probe_costs(m["frame_seconds"], (early, late), ctx.cfg.long_window)
     res["cost_s"] = cost
-    first, last = (cost[str(p)] for p in ctx.cfg.long_probes)
+    first, last = cost[str(early)], cost[str(late)]
     res["growth"] = last / first if first > 0 else None
     return res
 

@@ -33,7 +33,7 @@ class ReferenceVOConfig:
     features: str = "sift"      # "sift" | "orb"
     n_features: int = 3000
     ratio: float = 0.8          # Lowe ratio
-    ransac_px: float = 1.0      # essential-matrix inlier threshold; 1 px reproduces the numbers (SIFT at 0.5 px: 0.065 m)
+    ransac_px: float = 1.0      # essential-matrix inlier threshold; 1 px reproduces the numbers (docs/experiments.md)
     confidence: float = 0.999
     focal_scale: float = 1.0
 

@@ -89,7 +89,7 @@ class PoseGraph:
         robust: kernel of loop / cross-session closures: "cauchy", "huber" or "none".
         robust_param: kernel width ``k`` in whitened units (residual / sigma). A correct 6-dof
             closure has a whitened norm around sqrt(6) ~ 2.4, so ``k`` near 3 keeps it at full
-            weight; k = 1 made Cauchy drop correct closures on gtsam's KITTI 00 VO data (4.05 m vs 0.37 m RMSE).
+            weight; k = 1 made Cauchy drop correct closures on gtsam's KITTI 00 VO data (docs/experiments.md).
         relinearize_threshold: iSAM2 relinearisation threshold.
     """
 

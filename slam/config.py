@@ -89,6 +89,7 @@ BOUNDS: dict[str, Check] = {
     "seed": COUNT0,
     "frontend.kind": _choice(*FRONTEND_KINDS),
     "frontend.chunk": COUNT,
+    "frontend.prefetch": COUNT0,
     "frontend.posenet_prior": _choice("on_failure", "always"),
     "frontend.device": _choice("auto", "cpu", "cuda"),
     "frontend.size": _ints(2, lambda x: x >= 8, "[h, w], integers >= 8", nullable=True),

@@ -27,7 +27,7 @@ def _render(name: str, data_root: str | None) -> str:
 
 def _render_both(data_root: str | None) -> None:
     """Render (or find cached) the day and the night world at once: the renderer is mostly one
-    numpy thread, so on a cold cache two processes halve the wait (~110 s -> ~65 s on 2 cores)."""
+    numpy thread, so on a cold cache two processes shorten the wait (docs/experiments.md)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 

@@ -65,7 +65,7 @@ class DeFeatSource(FeatureSource):
         size on each new keyframe: its keypoints get ``place_desc`` from that map and the keyframe
         its global descriptor. Why: the cross-condition training (losses/cross_domain.py) ties day
         and night descriptors together at the trained size; at twice the size the fine map tracks
-        better but no night keyframe verified against a day one (0 of 665 candidates, demo town)."""
+        better but no night keyframe verified against a day one (demo town; docs/experiments.md)."""
         p = self.predictor
         todo = [kf for kf in keyframes if kf.feats.place_desc is None and kf.image is not None]
         if p.input_size == p.trained_size or not todo:

@@ -41,10 +41,10 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
             + (1 - a) * b * vals[v1, u0] + a * b * vals[v1, u1])
 
 
-# pycolmap's default of 100000 samples is for offline reconstruction: per frame, with the inlier
-# ratios of the learned front end at 192x640 (often < 20 % at 1 px), the essential matrix took
-# 0.31 s a call, half the run. 20000 samples find a 20 %-inlier model with 99.8 % chance, and left
-# the classical runs unchanged to the last digit (SIFT night, seeds 0 and 2); 5000 did not.
+# pycolmap's default of 100000 samples is for offline reconstruction: per frame, with the low inlier
+# ratios of the learned front end at 192x640, the essential matrix took a large share of the run.
+# 20000 samples find a 20 %-inlier model with 99.8 % chance, and left the classical runs unchanged;
+# 5000 did not (docs/experiments.md).
 RANSAC_MAX_TRIALS = 20000
 
 

@@ -51,7 +51,8 @@ def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:
 
     Why not always the first: they are held at the poses tracking gave them, and at the slow start of
     a drive those carry the least parallax; with rotation factors (slam.rotation_factors) the first
-    turn then came out 5-6 % short on KITTI 07, held at 0.4 of the run 1-2 %."""
+    turn of KITTI 07 then came out short, and holding keyframes later in the run shrank that error
+    (docs/experiments.md)."""
     if not 0.0 <= cfg.held_at <= 1.0:
         raise ValueError(f"global_ba.held_at must be in [0, 1], got {cfg.held_at}")
     return int(min(int(cfg.held_at * n_keyframes), max(0, n_keyframes - max(1, cfg.held))))

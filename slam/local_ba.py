@@ -1,7 +1,7 @@
 """Local bundle adjustment over a sliding window of keyframes (gtsam), and the landmark tracks it needs.
 
 Why: a keyframe's keypoint depths carry the scale from one keyframe to the next. Chained two-view
-estimates let every step's scale error compound (the synthetic loop came out ~40 % short with SIFT);
+estimates let every step's scale error compound (the synthetic loop came out far too short with SIFT);
 optimising the last few keyframes and the points they share against all their observations pins
 the scale of the newest keyframe to several earlier ones instead of one.
 

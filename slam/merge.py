@@ -1,9 +1,10 @@
 """Merging a live session into its reference run: a Sim(3), then one pose graph over both.
 
 Why not SE(3) closures alone: a monocular session's unit of length is its own. With the learned
-depth nearly flat, the day and night runs of the synthetic town came out 11x apart (27.7 and
-301 m per unit), so rigid cross-session closures pulled each night keyframe towards a place 11x
-too far from its neighbours and the pose graph had to break either the closures or the odometry.
+depth nearly flat, the day and night runs of the synthetic town came out an order of magnitude
+apart in metres per unit (docs/experiments.md), so rigid cross-session closures pulled each night
+keyframe towards a place much too far from its neighbours and the pose graph had to break either the
+closures or the odometry.
 
 So the live run is first solved on its own. The verified cross-session closures each imply a pose
 of a live keyframe in the reference's world; a similarity ``(s, R, t)`` fitted to those poses
@@ -123,9 +124,9 @@ def merged_graph(graph: PoseGraph, live_poses: dict[int, np.ndarray], ref_poses:
         closures: the cross-session closures to add.
         sim: live world -> reference world.
         cfg: the closures' kernel width and how much the live edges are loosened. Why loosen: on
-            the synthetic night run the tracking edges' errors against ground truth are 6.9 sigma
-            (median; p90 80) where a Gaussian 6-dof error would be 2.4, so at face value they
-            outvote every closure and the merged run keeps its own drift.
+            the synthetic night run the tracking edges' errors against ground truth are several
+            times what a Gaussian 6-dof error would give (about 2.4 sigma; docs/experiments.md), so
+            at face value they outvote every closure and the merged run keeps its own drift.
     """
     out = PoseGraph(robust=graph.robust, robust_param=cfg.robust_param)
     for k, T in ref_poses.items():

@@ -29,6 +29,7 @@ from .global_ba import GlobalBAConfig, adjust_all
 from .keyframes import KeyframeCriteria
 from .local_ba import LocalBAConfig
 from .rotation_factors import RotationFactorConfig, rotation_factors
+from .prefetch import prefetched
 from .run_graph import RunGraph
 from .track_linking import TrackLinkingConfig, link_tracks
 from .tracker import Tracker, TrackerConfig
@@ -124,9 +125,9 @@ def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predict
     each pass tracks with the focal length the previous pass's final adjustment estimated.
 
     Why: the final adjustment can correct the focal length, but the tracking, the triangulated
-    depths and the local adjustments of that run were made with the old one. KITTI 07 (SIFT,
-    kitti_sift.yaml, seeds 0-4): mean ATE 0.108 m from one pass, 0.096 m from two (better on every
-    seed), 0.100 m from three (seeds 0-1; the focal length keeps falling, 707 -> 699 -> 696 -> 695 px).
+    depths and the local adjustments of that run were made with the old one. On KITTI 07 (SIFT,
+    kitti_sift.yaml) a second pass helped on every seed and a third did not, while the focal length
+    kept falling (docs/experiments.md).
     ``final_adjustment["focal_passes"]`` lists the focal length (px, working size) each pass started from
     and the one it ended with; ``seconds`` and ``fps`` count all passes.
     """
@@ -193,7 +194,7 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     chunk = max(1, int(cfg["frontend"]["chunk"]))
     t0 = time.perf_counter()
     # the networks get every core; matching, RANSAC and the graph work on small matrices where a
-    # second intra-op thread only adds synchronisation (10-50x slower matching on a busy machine)
+    # second intra-op thread only adds synchronisation (matching many times slower on a busy machine)
     net_threads = torch.get_num_threads()
     with _threads(1):
         return _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads, progress, t0)
@@ -208,21 +209,30 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
     relocalised = False
     frame_seconds: list[float] = []
     bar = tqdm(total=n, desc=f"slam {seq.name} [{source.name}]", unit="frame", disable=not progress, dynamic_ncols=True)
-    for start in range(0, n, chunk):
-        t_chunk = time.perf_counter()
+    ahead = int(cfg["frontend"]["prefetch"])
+
+    def prepare(start: int):
+        """Decode, resize and extract one chunk (in the prefetch worker when ``frontend.prefetch`` > 0)."""
+        t = time.perf_counter()
         loaded = _load_chunk(seq, list(range(start, min(n, start + chunk))), hw)
         good = [(i, img) for i, img, _ in loaded if img is not None]
-        with _threads(net_threads):
+        # Prefetching, the network has one core and tracking the other; serially, the network gets both.
+        with _threads(1 if ahead else net_threads):
             feats = dict(zip([i for i, _ in good], source.extract([img for _, img in good]))) if good else {}
+        return loaded, good, feats, time.perf_counter() - t
+
+    for loaded, good, feats, t_extract in prefetched(prepare, range(0, n, chunk), ahead):
+        t_chunk = time.perf_counter()
         priors = {}
         mode = cfg["frontend"]["posenet_prior"]
         if source.has_prior and mode == "always" and tracker is not None and tracker.ref is not None and good:
-            with _threads(net_threads):
+            with _threads(1 if ahead else net_threads):  # never re-thread torch while the worker runs a network
                 P = source.prior(tracker.ref.image, [img for _, img in good])
             priors = {i: (tracker.ref.kf_id, P[k]) for k, (i, _) in enumerate(good)}
         elif source.has_prior and mode == "on_failure":
             priors = {i: _lazy_prior(source, lambda: tracker, img) for i, img in good}
-        shared = (time.perf_counter() - t_chunk) / max(len(loaded), 1)
+        # per-frame share of the chunk's work: extraction (overlapped with tracking when prefetching) and priors
+        shared = (t_extract + time.perf_counter() - t_chunk) / max(len(loaded), 1)
         for i, img, warn in loaded:
             t_frame = time.perf_counter()
             if tracker is None:
@@ -292,10 +302,9 @@ def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, aft
     "global_ba": ...}`` (None where a stage did not run).
 
     Why not after a merge: the merge bends the live run onto its closures with loosened tracking
-    edges, so its depths no longer fit its poses (reprojection RMSE 19-21 px before the adjustment,
-    7-9 px without a merge), and the adjustment undoes the bend. Synthetic night on the day run,
-    defeat, seeds 0 / 1 / 2: ATE 4.63 / 9.38 / 3.59 m after the merge, 5.91 / 9.38 / 4.97 m after the
-    adjustment (seed 1: LM took no step).
+    edges, so its depths no longer fit its poses (a much larger reprojection RMSE before the
+    adjustment than without a merge), and the adjustment undoes the bend: on synthetic night against
+    the day run (defeat) the ATE got worse or stayed the same, never better (docs/experiments.md).
     """
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
     for kf in live:

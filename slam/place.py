@@ -149,7 +149,7 @@ class PlaceDatabase:
 def sequence_candidates(order: list[int], last: int, gap: int, ahead: int, window: int) -> list[int]:
     """Keyframes of a reference run to verify after a match with ``last``, ``gap`` live keyframes ago.
 
-    Retrieval alone placed 3 of 76 night keyframes in the day run; once one is placed, the next
+    Retrieval alone placed few night keyframes in the day run; once one is placed, the next
     ones most likely show the reference keyframes that follow it. So the one before ``last``,
     ``last`` and up to ``gap + 1 + ahead`` after it are proposed, while ``gap <= window``.
 

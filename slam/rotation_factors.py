@@ -4,10 +4,10 @@ keyframes from the essential matrix of all their matches.
 Why: the adjustment sees only landmark tracks with depth, and in monocular driving those are the
 near, well-triangulated points; the distant ones that pin rotation best never get a depth. A
 five-point solve on every descriptor match between two keyframes uses them too. On KITTI 07 (SIFT,
-kitti_sift.yaml, seeds 0 / 1) the adjusted rotations alone leave 0.066 / 0.055 m of ATE (the estimate with
-the ground-truth translations), with these factors 0.043 / 0.034 m. With the gauge on the first two
-keyframes the step lengths get worse (the slow first turn 5-6 % short; ATE over seeds 0-4, mean 0.096 ->
-0.112 m); held 0.4 into the run (``global_ba.held_at``, as in kitti_sift.yaml) the mean is 0.0897 m.
+kitti_sift.yaml) they lower the rotation part of the ATE (the estimate with the ground-truth
+translations). With the gauge on the first two keyframes the step lengths get worse (the slow first
+turn comes out short and the ATE rises); held later in the run (``global_ba.held_at``, as in
+kitti_sift.yaml) the factors improve the ATE (docs/experiments.md).
 
 The essential matrix depends on the focal length, so the factors are only added in the passes that
 track with the self-calibrated one (``from_pass``): at the calibrated 707 px they hold the focal length

@@ -5,8 +5,8 @@ Why: tracks grow only along the matches the tracker accepted (each keyframe to i
 is split into many short tracks and the turn's scale rests on chained short baselines. Before the
 final bundle adjustment each keyframe is matched to the earlier keyframes that should see the same
 scene, guided by the current poses and depths, and the tracks are joined through those matches:
-the adjustment then sees each point from every keyframe that observed it (KITTI 07, SIFT, ATE
-Sim(3) over seeds 0-2: 0.22 -> 0.15 m).
+the adjustment then sees each point from every keyframe that observed it (lower ATE on KITTI 07
+with SIFT; docs/experiments.md).
 
 A track is a connected component of the graph whose nodes are (keyframe, keypoint) and whose
 edges are the existing tracks and the new matches. A component that holds two keypoints of one
@@ -48,7 +48,7 @@ def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], c
     Only keypoints of a with depth take part: each is searched within ``radius`` of where the poses
     put it in b, must land within ``max_reproj_px`` of that prediction and within ``max_epipolar_px``
     of its epipolar line. (Depth-less keypoints matched along their epipolar lines and triangulated
-    were tried: even with only multi-view-consistent tracks kept, KITTI 07 got worse, 0.12 -> 0.18-0.20 m.)
+    were tried: even with only multi-view-consistent tracks kept, KITTI 07 got worse.)
     """
     T_b_a = inv_pose(np.asarray(b.T_world_cam, np.float64)) @ np.asarray(a.T_world_cam, np.float64)
     kp_a = a.feats.keypoints.astype(np.float64)

@@ -161,7 +161,7 @@ class Tracker:
             cur_world = kf_cur.T_world_cam @ res.T_ref_cam if kf_cur is not None else res.T_world_cam
             # project onto SO(3): frames predicted from the velocity feed the next velocity, and
             # inv_pose's R^T is the inverse only of an exact rotation, so the error doubled per
-            # lost frame (1e-6 -> 3.5e-3 over one night outage, then the pose graph refused the keyframe)
+            # lost frame (over one night outage it grew until the pose graph refused the keyframe)
             V = inv_pose(prev_world) @ cur_world
             V[:3, :3] = nearest_rotation(V[:3, :3])
             self._velocity = V
@@ -218,8 +218,8 @@ class Tracker:
 
         Why: a new keyframe's depths carry the scale on to the next, and a depth triangulated at a
         small angle turns the step's rotation and pixel errors into depth error in proportion to
-        depth over baseline. On the slow turns of KITTI 07 the scale drifted 15-20 % that way (SIFT,
-        ATE Sim(3) over 3 seeds: 0.42 m at 0.5 deg, 0.22 m at 2 deg with the top-up). Where that
+        depth over baseline. On the slow turns of KITTI 07 the scale drifted that way (SIFT: the higher
+        angle with the top-up gave a much lower ATE; docs/experiments.md). Where that
         leaves fewer than ``min_depth_points`` depths (with the ``known`` ones, transferred from the
         reference), the best-conditioned of the matches down to ``weak_triangulation_deg`` make up
         the count: PnP on the next frames needs points more than it needs them precise.
@@ -375,8 +375,8 @@ class Tracker:
 
         A vehicle does not turn 10 degrees more than predicted between two frames; an essential
         matrix on a near-degenerate scene does, and as a keyframe such a pose spoils the map (on
-        the synthetic loop: 20 degrees in one frame). A translation gate was tried and dropped: the
-        monocular step length varies too much with the depth it rests on (night SIFT ATE 10.8 -> 21 m).
+        the synthetic loop). A translation gate was tried and dropped: the monocular step length
+        varies too much with the depth it rests on (night SIFT got much worse with it).
         """
         if est is None or T_prior is None:
             return est
@@ -489,7 +489,7 @@ class Tracker:
             prior, lazy = prior(), False
         T_prior = self._prior(None if lazy else prior)
         # geometry is judged against the constant-velocity model, not against PoseNet: a network
-        # trained elsewhere is the less reliable of the two (KITTI, synthetic model: 26 lost frames instead of 18)
+        # trained elsewhere is the less reliable of the two (KITTI with the synthetic model lost more frames)
         learned = prior is not None and not lazy
         if not self._has_depth(self.ref):
             return self._track_uninitialised(index, image, feats, timestamp, T_prior)

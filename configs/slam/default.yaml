@@ -5,14 +5,15 @@ seed: 0                      # RANSAC seeds and cv2.setRNGSeed
 frontend:
   kind: defeat               # defeat | orb | sift (--frontend overrides)
   chunk: 8                   # frames per batched network call
+  prefetch: 1                # chunks decoded and run through the networks ahead of tracking (0: serial)
   posenet_prior: on_failure  # on_failure: PoseNet only when the constant-velocity prior fails | always
   device: auto               # auto | cpu | cuda
   size: null                 # working (h, w); null: the network input size, or for classical
   max_width: 1280            #   front ends without a network the image size capped at this width
   net_size: [192, 640]       # (h, w) DispNet/FeatNet run at (multiples of 32; PoseNet keeps its trained size);
                              #   null: the size they were trained at. The shipped models are 96x320; at 192x640 their
-                             #   finer maps track far better (synthetic loop, seed 0: ATE day 29.0 -> 5.8 m, night
-                             #   28.5 -> 12.9 m) at about 3x the time. Place recognition then runs FeatNet at the
+                             #   finer maps track far better on the synthetic loop, day and night, at several times
+                             #   the cost (docs/experiments.md). Place recognition then runs FeatNet at the
                              #   trained size (FrameFeatures.place_desc): only there do day and night descriptors agree.
   learned_depth: false       # classical front ends: use the checkpoint's depth (only sensible when it was trained on this domain)
   keypoints:                 # defeat front end: where descriptors are sampled from the dense map
@@ -52,7 +53,7 @@ tracker:
   min_depth_points: 150
   rescale_triangulation: false  # monocular: pin new triangulations to the reference's scale
   densify_min_deg: 2.0       # monocular: tracked frames triangulate the keyframe's depth-less matches at this parallax
-  ransac_max_trials: 20000   # essential-matrix RANSAC samples at most (pycolmap's default, 100000, took half the defeat run)
+  ransac_max_trials: 20000   # essential-matrix RANSAC samples at most (pycolmap's default, 100000, is too slow per frame)
   max_rotation_change_deg: 10.0  # a pose whose rotation is this far from the prior's (motion model / PoseNet) is rejected
 
 keyframe:
@@ -73,7 +74,7 @@ local_ba:                    # sliding-window bundle adjustment at each new keyf
   max_depth: 80.0
 
 track_linking:               # before global_ba: match keyframes min_gap..max_gap apart, join their tracks (slam.track_linking)
-  enabled: false             # on in kitti_sift.yaml (KITTI 07 SIFT ATE 0.22 -> 0.15 m) and kitti.yaml (ORB, stricter: 0.29 -> 0.28 m)
+  enabled: false             # on in kitti_sift.yaml and kitti.yaml (ORB, stricter): both help on KITTI 07 (docs/experiments.md)
   min_gap: 2
   max_gap: 12
   radius: 15.0               # px around the position the poses and depth predict
@@ -89,8 +90,8 @@ global_ba:                   # at the end: all live keyframes and tracks, with t
   held_at: 0.0               # ... from this far into the run (fraction of the keyframes; 0: the first; kitti_sift.yaml 0.4)
   min_shared: 20             # keyframe pairs with this many common tracks drop their pose-graph edge
   max_keyframes: 400         # longer runs keep the pose-graph result
-  after_merge: false         # --reference: keep the merged pose-graph result (the adjustment undid the merge's bend:
-                             #   synthetic night, seeds 0 / 1 / 2, ATE 4.63 / 9.38 / 3.59 m -> 5.91 / 9.38 / 4.97 m)
+  after_merge: false         # --reference: keep the merged pose-graph result (the adjustment undid the merge's bend
+                             #   and made synthetic night worse; slam.pipeline, docs/experiments.md)
   refine_focal: false        # also estimate the focal length (self-calibration; on in kitti.yaml and kitti_sift.yaml)
   focal_passes: 1            # with refine_focal: track the sequence again with the refined focal length, this many runs in all
 
@@ -108,12 +109,12 @@ backend:
   prior_sigmas: [0.05, 0.05, 0.05, 0.5, 0.5, 0.5]      # PoseNet / motion-model links (rad, m)
   reference_prior_sigmas: [0.5, 0.5, 0.5, 5.0, 5.0, 5.0]  # soft anchor of the first keyframe with --reference
   rescale_non_keyframes: false  # frames keep their place between their keyframe and the next when the final solve
-                             #   changes that distance (on in kitti_sift.yaml; KITTI 07 SIFT RPE 0.021 -> 0.014 m)
+                             #   changes that distance (on in kitti_sift.yaml: lower RPE on KITTI 07 with SIFT)
   loop_sigma_scale: 2.0      # closures: sigmas of a tracking edge with the same inliers, times this
   session_merge: true        # --reference: solve the run alone, then bring it over by a Sim(3) fitted to its closures (slam.merge)
   merge_min_spread: 0.1      # ... the scale is fitted only if the closures spread over this fraction of the run (RMS)
   merge_robust_param: 3.0    # ... closures' kernel width there (a right 6-dof closure is ~2.4 sigma off)
-  merge_live_sigma_scale: 4.0  # ... the live run's edges loosened this much (night: 6.9 sigma median error against the truth)
+  merge_live_sigma_scale: 4.0  # ... the live run's edges loosened this much (night: their errors against the truth far exceed their sigmas)
 
 place:
   enabled: true
@@ -125,8 +126,8 @@ place:
   ratio: 1.0                 # mutual nearest neighbours only: day/night descriptors rarely pass Lowe's test
   guided: 4                  # --reference: also verify the reference keyframes up to this many past the last match ...
   guided_window: 10          # ... while that match is at most this many live keyframes old (0 / 0: retrieval only)
-  guided_min_inliers: 60     # those need this many inliers and this ratio: 114 night/day pairs > 20 m apart
-  guided_min_inlier_ratio: 0.18  # reached at most 56 inliers and 0.16; the right day keyframe 30-147 and 0.08-0.37
+  guided_min_inliers: 60     # those need this many inliers and this ratio: set just above what night/day
+  guided_min_inlier_ratio: 0.18  #   pairs of different places reached (docs/experiments.md)
   max_error_px: 6.0          # PnP inlier threshold at working size: 3 px of the 96x320 map the place descriptors come from
 
 mapping:

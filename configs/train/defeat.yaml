@@ -12,6 +12,10 @@ data:
               synthetic_day_town4, synthetic_night_town4]
   size: [96, 320]
   frame_gap: 1
+  # Day frames first: from scratch, depth and pose bootstrap each other, and with night frames mixed in
+  # from the start that bootstrap barely moves (docs/experiments.md).
+  warmup_sequences: [synthetic_day_town2, synthetic_day_town3, synthetic_day_town4]
+  warmup_steps: 2000
 model:
   num_layers: 18
   width: 16

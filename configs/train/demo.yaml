@@ -1,5 +1,5 @@
 # The committed demo checkpoints (defeat/assets/demo.pt and demo_nofeat.pt): synthetic day and night,
-# sized for 2 CPU cores and small files (8.2 MB + 6.9 MB). They were made with (about 40 min each on 1 core):
+# sized for 2 CPU cores and small files (8.2 MB + 6.9 MB). They were made with:
 #   OMP_NUM_THREADS=1 python -m defeat.train --config configs/train/demo.yaml --out runs/demo_train
 #   python -m defeat.export --run runs/demo_train --out defeat/assets/demo.pt
 #   OMP_NUM_THREADS=1 python -m defeat.train --config configs/train/demo.yaml --out runs/demo_nofeat \

@@ -2,10 +2,10 @@
 # demo.pt's FeatNet on eq. 7-8 between aligned day and night frames of a second town (synthetic_*_town1), whose
 # ground-truth depth and poses supply the correspondences; frames 3 apart within each run are paired as well.
 # DispNet and PoseNet stay as trained (train.objective: cross_domain). The evaluation town's ground truth is
-# never used. The shipped defeat/assets/demo_xdomain.pt was made with (3000 steps, 38 min on 2 CPU cores):
+# never used. The shipped defeat/assets/demo_xdomain.pt was made with (3000 steps):
 #   python -m defeat.train --config configs/train/synthetic_crossdomain.yaml --out runs/crossdomain
 #   python -m defeat.export --run runs/crossdomain --out defeat/assets/demo_xdomain.pt
-# --set train.objective=full adds the self-supervised losses on data.sequences (all three networks; ~4 s a step).
+# --set train.objective=full adds the self-supervised losses on data.sequences (all three networks; much slower steps).
 seed: 0
 data:
   sequences: [synthetic_day, synthetic_night]   # used by train.objective=full only

@@ -11,8 +11,8 @@ C2 = 0.03 ** 2
 def _window_mean(x: torch.Tensor) -> torch.Tensor:
     """3x3 box mean with reflection padding: same size out, every window fully inside the image.
 
-    A depthwise convolution rather than ``avg_pool2d``: on CPU its forward and backward are 2-3x
-    faster for the same sums, and SSIM's five means go through it as one stacked call.
+    A depthwise convolution rather than ``avg_pool2d``: on CPU its forward and backward are faster
+    for the same sums, and SSIM's five means go through it as one stacked call.
     """
     C = x.shape[1]
     weight = torch.full((C, 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)

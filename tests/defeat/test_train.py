@@ -178,3 +178,22 @@ def test_packed_state_travels_and_resumes(straight_run, tmp_path, data_root):
     assert _state(mid / "checkpoints" / "last.pt")["step"] == 4
     rows = [json.loads(l) for l in (moved / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4] and all("known_warp" in r for r in rows)
+
+
+def test_warm_up_draws_only_from_its_sequences(tiny_town, tmp_path):
+    from defeat.config import ConfigError, validate
+    from defeat.train import Trainer, build_data
+
+    model = {"width": 8, "feat_width": 8, "feat_dims": 8, "feat_blocks": [1, 1, 1, 1], "use_features": False}
+    cfg = validate({"data": {"sequences": tiny_town, "size": [64, 192], "warmup_sequences": [tiny_town[0]],
+                             "warmup_steps": 3}, "model": model, "train": {"batch_size": 2}})
+    data = build_data(cfg, None)
+    trainer = Trainer(cfg, tmp_path, torch.device("cpu"), data)
+    seq_of = [s for s, _ in data.index]
+    assert all(seq_of[i] == 0 for step in range(3) for i in trainer.batch_ids(step))
+    later = {seq_of[i] for step in range(3, 12) for i in trainer.batch_ids(step)}
+    assert later == {0, 1}
+    with pytest.raises(ConfigError, match="warmup_sequences"):
+        validate({"data": {"sequences": tiny_town[:1], "warmup_sequences": ["elsewhere"], "warmup_steps": 3}})
+    with pytest.raises(ConfigError, match="warmup_steps"):
+        validate({"data": {"sequences": tiny_town, "warmup_steps": 3}})

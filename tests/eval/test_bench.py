@@ -12,7 +12,7 @@ from eval.bench import main
 from eval.bench_features import Pair, choose_pairs, classical_descriptors, score_pairs
 from eval.bench_report import build_rows, format_markdown, format_table, format_value
 from eval.bench_runner import Runner, StepError, SyntheticGT, parse_json_stdout, read_calib_K
-from eval.bench_sections import BenchConfig, probe_costs, read_frame_times, section_speed
+from eval.bench_sections import BenchConfig, probe_costs, read_frame_times, same_place_probe, section_speed
 
 SECTIONS = {
     "speed": {"nets_fps": 20.0, "nets_size": [96, 320], "train_step_s": 0.9, "bare_fwd_bwd_s": 0.3,
@@ -43,7 +43,7 @@ def _rows_by(rows, section, case, metric):
 def test_rows_aggregate_every_section():
     rows = build_rows(SECTIONS)
     assert [r["section"] for r in rows][0] == "speed"  # fixed order, whatever the dict order
-    assert _rows_by(rows, "speed", "SLAM / bare forward, synthetic_night", "ratio")["value"] == 0.25
+    assert _rows_by(rows, "speed", "SLAM / bare forward at 96x320, synthetic_night", "ratio")["value"] == 0.25
     assert _rows_by(rows, "speed", "training step (batch 4)", "s")["value"] == 0.9
     assert _rows_by(rows, "long drive", "1100 synthetic frames 96x320, orb", "late / early per-frame cost"
                     )["value"] == 1.2
@@ -89,13 +89,17 @@ def test_format_value(value, text):
     assert format_value(value) == text
 
 
-def test_speed_ratio_only_at_the_same_resolution():
+def test_speed_ratio_against_the_bare_forward_at_each_working_size():
     profile = {"size": [96, 320], "forward": {"all_nets_fps": 10.0}, "train": {"train_step_s": 1.0,
                "bare_fwd_bwd_s": 0.5, "train_over_bare": 2.0}}
     acc = {"a": {"defeat": {"fps": 2.0, "working_size": [96, 320]}},
-           "b": {"defeat": {"fps": 4.0, "working_size": [192, 640]}}, "c": {"defeat": {"error": "x"}}}
-    s = section_speed(None, profile, acc)
-    assert s["slam_over_nets"] == {"a": 0.2} and set(s["slam_defeat"]) == {"a", "b"}
+           "b": {"defeat": {"fps": 4.0, "working_size": [192, 640]}},
+           "b2": {"defeat": {"fps": 1.0, "working_size": [192, 640]}}, "c": {"defeat": {"error": "x"}}}
+    asked = []
+    s = section_speed(None, profile, acc, bare_fps=lambda size: asked.append(size) or 5.0)
+    assert asked == [(192, 640)]  # timed once per distinct size other than the profile's
+    assert s["slam_over_nets"] == {"a": 0.2, "b": 0.8, "b2": 0.2} and set(s["slam_defeat"]) == {"a", "b", "b2"}
+    assert s["bare_fps_at"] == {"96x320": 10.0, "192x640": 5.0}
 
 
 def test_probe_costs_and_frame_time_readers(tmp_path):
@@ -287,3 +291,15 @@ def test_accuracy_section_runs_kitti_on_the_tuned_configs():
     assert load_config(sift)["track_linking"]["enabled"] is True
     assert load_config(orb)["track_linking"]["ratio"] == 0.7
     assert accuracy_config("kitti_07", "defeat") is None and accuracy_config("synthetic_day", "sift") is None
+
+
+def test_late_probe_is_the_same_place_on_a_later_lap():
+    lap = 37  # frames per lap of a circular drive, three and a half laps
+    a = 2 * np.pi * np.arange(130) / lap
+    centres = np.stack([10 * np.cos(a), 10 * np.sin(a), np.zeros_like(a)], axis=1)
+    late = same_place_probe(centres, early=5, late_from=60, window=4)
+    assert late == 5 + 2 * lap  # frame 79: the first revisit at or after frame 60
+    best = min(range(60, 127), key=lambda i: np.linalg.norm(centres[i - 1] - centres[4]))
+    assert late == best
+    with pytest.raises(ValueError, match="drive longer"):
+        same_place_probe(centres, early=5, late_from=128, window=4)

@@ -153,7 +153,7 @@ def _lamp_light(scene, town: Town, cam: np.ndarray, p: np.ndarray, n: np.ndarray
 def _glare(img: np.ndarray) -> np.ndarray:
     """Bloom and a horizontal streak around over-exposed light sources (H, W, 3) linear.
 
-    Blurred at quarter resolution: the halo is smooth, so nothing is lost and it is 10x cheaper.
+    Blurred at quarter resolution: the halo is smooth, so nothing is lost and it is much cheaper.
     """
     bright = np.clip(img - 1.0, 0, 4.0).astype(np.float32)
     h, w = img.shape[:2]
