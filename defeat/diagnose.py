@@ -18,6 +18,11 @@ Writes FILE.json with:
   T_{t+1}_t with its translation times s, for each s of ``warp_scales``, and its argmin
   (a model that learned appearance: near 1; a positional code: 0); ``photo_warp_curve``, the
   same on the RGB images, is the control (its minimum must be at 1 for any model);
+- ``depth_spearman`` and ``depth_abs_rel``: rank correlation of DispNet's depth with the rendered depth
+  and its median-scaled abs_rel (depth under 80 m; the sky excluded), the mean over the N frames;
+  ``pose_translation_cos``: cosine between PoseNet's translation for (t, t+1) and the true one, mean over
+  the pairs (both at the trained size). A run whose depth and pose never bootstrapped shows Spearman and
+  cosine near 0;
 - the checkpoint, its config and the package version.
 
 `eval.feature_diagnostics` holds the bench's reference implementation of the two scores; this
@@ -49,6 +54,7 @@ WARP_SCALES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 MIN_FLOW_PX = 5.0        # at the network size: below it the same pixel nearly is the true match
 OCCLUSION_TOL = 0.05     # relative depth agreement of a match with frame t+1's depth (as eval.features)
 BATCH = 8
+MAX_EVAL_DEPTH = 80.0    # metres: depth scores leave out the sky and the far end (as eval.depth --max-depth 80)
 
 
 # -- the two scores ----------------------------------------------------------------------------
@@ -177,6 +183,38 @@ def pair_sums(feats: torch.Tensor, images: torch.Tensor, depths: torch.Tensor, K
     return {"wins": wins, "considered": considered, "feat": f_err.double(), "photo": p_err.double(), "pixels": pixels}
 
 
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation of two 1-D samples (ties broken by position)."""
+    ra = np.argsort(np.argsort(a)).astype(np.float64)
+    rb = np.argsort(np.argsort(b)).astype(np.float64)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    den = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / den) if den > 0 else 0.0
+
+
+def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, max_depth: float = MAX_EVAL_DEPTH) -> tuple[float, float]:
+    """(Spearman, median-scaled abs_rel) of one (h, w) depth map against the ground truth."""
+    m = (gt_depth > 0) & (gt_depth < max_depth) & np.isfinite(pred_depth)
+    p, t = pred_depth[m].astype(np.float64), gt_depth[m].astype(np.float64)
+    p = p * np.median(t) / np.median(p)
+    return rank_correlation(p, t), float(np.mean(np.abs(p - t) / t))
+
+
+def geometry_scores(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, pairs: list[tuple[int, int]],
+                    T_true: list[np.ndarray]) -> dict:
+    """Depth (``depth_spearman``, ``depth_abs_rel``) of ``images`` and PoseNet's translation direction
+    (``pose_translation_cos``) for each (a, b) of ``pairs`` against ``T_true`` (T_b_a)."""
+    depth = torch.cat([pred.depth_and_features(images[i:i + BATCH])[0] for i in range(0, len(images), BATCH)])
+    scores = np.array([depth_scores(d[0].float().numpy(), g.numpy()) for d, g in zip(depth, depths)])
+    a, b = zip(*pairs)
+    T = pred.relative_pose(images[list(a)], images[list(b)])
+    t, tg = T[:, :3, 3], np.stack([x[:3, 3] for x in T_true])
+    cos = (t * tg).sum(1) / np.maximum(np.linalg.norm(t, axis=1) * np.linalg.norm(tg, axis=1), 1e-12)
+    return {"depth_spearman": float(scores[:, 0].mean()), "depth_abs_rel": float(scores[:, 1].mean()),
+            "pose_translation_cos": float(cos.mean())}
+
+
 def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[int, int]) -> dict:
     """All diagnostics of ``pred`` on ``seq`` at network size ``size`` (h, w) (see the module docstring).
 
@@ -197,6 +235,15 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
         ab = [pos[t], pos[t + 1]]
         T_b_a = torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
         sums.append(pair_sums(feats[ab], images[ab], depths[ab], K, T_b_a, alpha))
+    # Depth and pose are scored at the trained size: a --size for FeatNet may be too small for DispNet.
+    g_images, g_depths = load_frames(seq, idx, pred.trained_size)
+    run_size = pred.input_size
+    pred.set_input_size(None)
+    try:
+        geometry = geometry_scores(pred, g_images, g_depths, [(pos[t], pos[t + 1]) for t in ts],
+                                   [np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t] for t in ts])
+    finally:
+        pred.set_input_size(run_size)
     total = {k: sum(s[k] for s in sums) for k in sums[0]}
     f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
     p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
@@ -207,7 +254,7 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
             "feat_warp_argmin_scale": WARP_SCALES[int(np.argmin(f_curve))],
             "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
             "warp_pixels": total["pixels"], "frames": ts, "pairs": len(ts), "size": list(size),
-            "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha}
+            "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha, **geometry}
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -263,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
     tmr = "n/a" if r["true_match_rate"] is None else f"{r['true_match_rate']:.3f}"
     print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
           f"{r['positional_share']:.3f}, true match beats same pixel {tmr} of {r['true_match_points']}, "
-          f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); wrote {args.out}")
+          f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); depth Spearman "
+          f"{r['depth_spearman']:.3f}, abs_rel {r['depth_abs_rel']:.3f}; PoseNet translation cosine "
+          f"{r['pose_translation_cos']:.3f}; wrote {args.out}")
     return 0
 
 

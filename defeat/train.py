@@ -13,7 +13,9 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -205,8 +207,9 @@ class Trainer:
         bar = tqdm(total=max_steps, initial=self.step, disable=self.rank != 0, dynamic_ncols=True,
                    desc="train", file=sys.stderr)
         last = time.perf_counter()
-        with open(log_path, "a") if self.rank == 0 else open(os.devnull, "w") as log:
-            while self.step < max_steps:
+        stop = StopRequest(enabled=self.world == 1)
+        with stop, open(log_path, "a") if self.rank == 0 else open(os.devnull, "w") as log:
+            while self.step < max_steps and not stop.requested:
                 logged = self.train_step()
                 if logged is None:
                     if self.bad_steps >= t["max_bad_steps"]:
@@ -231,6 +234,39 @@ class Trainer:
         bar.close()
         if self.step % t["ckpt_every"] != 0:
             self.save()
+        if stop.requested:
+            print(f"stopped by signal {stop.requested} at step {self.step}; saved "
+                  f"{self.out / 'checkpoints' / 'last.pt'} (continue with --resume)", file=sys.stderr)
+
+
+class StopRequest:
+    """SIGTERM / SIGINT while training: finish the current step, save a checkpoint, return normally.
+
+    A long CPU run is stopped and resumed many times (across sessions); without this, the steps since
+    the last periodic checkpoint would be lost. A second signal falls through to the default action.
+    Single-process runs only: DDP ranks would have to agree on the step to stop at.
+    """
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled and threading.current_thread() is threading.main_thread()
+        self.requested: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested is not None:  # asked twice: stop now
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
+        self.requested = signum
+
+    def __enter__(self) -> "StopRequest":
+        if self.enabled:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 def truncate_log(path: Path, step: int) -> None:

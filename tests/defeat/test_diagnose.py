@@ -93,6 +93,7 @@ def test_cli_writes_the_record(world, checkpoint, tmp_path, capsys):
     assert r["feat_warp_argmin_scale"] == r["warp_scales"][int(np.argmin(r["feat_warp_curve"]))]
     assert r["photo_warp_argmin_scale"] == 1.0
     assert r["config"]["model"]["feat_dims"] == 8 and r["version"] and len(r["checkpoint_sha256"]) == 64
+    assert -1.0 <= r["depth_spearman"] <= 1.0 and r["depth_abs_rel"] >= 0 and -1.0 <= r["pose_translation_cos"] <= 1.0
     assert "positional share" in capsys.readouterr().out
     # --size rescales the frames and K with them
     assert dg.main(["--checkpoint", str(checkpoint), "--sequence", str(world.root), "--frames", "2",
@@ -112,3 +113,19 @@ def test_cli_errors_name_the_path(world, checkpoint, data_root, tmp_path, capsys
     kitti = data_root / "kitti_odometry" / "sequences" / "07"  # poses, but no depth
     assert dg.main(["--checkpoint", str(checkpoint), "--sequence", str(kitti), "--out", out]) == 2
     assert "no ground-truth depth" in capsys.readouterr().err
+
+
+def test_rank_correlation_agrees_with_scipy():
+    from scipy.stats import spearmanr
+
+    from defeat.diagnose import depth_scores, rank_correlation
+
+    g = np.random.default_rng(0)
+    a = g.normal(size=500)
+    b = a + g.normal(scale=0.7, size=500)
+    assert rank_correlation(a, b) == pytest.approx(spearmanr(a, b).correlation, abs=1e-12)
+    gt = g.uniform(2, 90, size=(12, 20))
+    rho, rel = depth_scores(0.01 * gt, gt)  # the true depth at another scale: perfect after median scaling
+    assert rho == pytest.approx(1.0) and rel == pytest.approx(0.0, abs=1e-12)
+    rho, _ = depth_scores(1.0 / gt, gt)
+    assert rho == pytest.approx(-1.0)

@@ -197,3 +197,24 @@ def test_warm_up_draws_only_from_its_sequences(tiny_town, tmp_path):
         validate({"data": {"sequences": tiny_town[:1], "warmup_sequences": ["elsewhere"], "warmup_steps": 3}})
     with pytest.raises(ConfigError, match="warmup_steps"):
         validate({"data": {"sequences": tiny_town, "warmup_steps": 3}})
+
+
+def test_sigterm_saves_the_step_it_reached(tmp_path, data_root):
+    """A stopped run (SIGTERM) finishes its step, checkpoints it and exits 0: no step is lost."""
+    import signal
+    import time
+
+    out = tmp_path / "stopped"
+    cmd = [sys.executable, "-m", "defeat.train", *_args(out, data_root, 500, "train.ckpt_every=1000")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    log = out / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and (not log.is_file() or len(log.read_text().splitlines()) < 2):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 0, err[-2000:]
+    steps = len(log.read_text().splitlines())
+    assert 2 <= steps < 500 and "stopped by signal" in err
+    assert _state(out / "checkpoints" / "last.pt")["step"] == steps
