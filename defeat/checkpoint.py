@@ -115,3 +115,13 @@ def load_model_state(model: torch.nn.Module, state: dict, path: str | Path) -> N
     if missing or unexpected:
         raise IncompatibleCheckpoint(f"{path}: incompatible parameters (missing {missing[:5]}, unexpected {unexpected[:5]})")
     model.load_state_dict(state)
+
+
+SHIPPED = ("demo_xdomain.pt", "demo.pt")  # under defeat/assets, first present wins
+
+
+def shipped_checkpoint() -> Path | None:
+    """The model the tools use by default (``defeat/assets/demo_xdomain.pt``: demo.pt with FeatNet fine-tuned
+    on the cross-domain term, configs/train/synthetic_crossdomain.yaml; else ``demo.pt``), or None."""
+    assets = Path(__file__).resolve().parent / "assets"
+    return next((assets / n for n in SHIPPED if (assets / n).is_file()), None)

@@ -13,6 +13,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from defeat.checkpoint import shipped_checkpoint
+
 from .classical import ClassicalSource, FeatureSource, _learned_depth
 from .geometry_est import sample_map
 from .keypoints import detect, sample_descriptors
@@ -87,14 +89,9 @@ class DeFeatSource(FeatureSource):
         return self.predictor.relative_pose(src.contiguous(), dst.contiguous())
 
 
-DEFAULT_CHECKPOINTS = ("demo_xdomain.pt", "demo.pt")  # under defeat/assets, first present wins
-
-
 def default_checkpoint() -> Optional[Path]:
-    """The shipped model: ``defeat/assets/demo_xdomain.pt`` (demo.pt with FeatNet fine-tuned on the
-    cross-domain term, configs/train/synthetic_crossdomain.yaml), else ``demo.pt``; None without either."""
-    assets = Path(__file__).resolve().parents[1] / "defeat" / "assets"
-    return next((assets / n for n in DEFAULT_CHECKPOINTS if (assets / n).is_file()), None)
+    """The shipped model (:func:`defeat.checkpoint.shipped_checkpoint`), or None without it."""
+    return shipped_checkpoint()
 
 
 def load_predictor(checkpoint: Optional[str | Path], device: str = "auto",
