@@ -87,13 +87,15 @@ class PoseGraph:
 
     Args:
         robust: kernel of loop / cross-session closures: "cauchy", "huber" or "none".
-        robust_param: kernel width ``k`` in whitened units (residual / sigma). A correct 6-dof
-            closure has a whitened norm around sqrt(6) ~ 2.4, so ``k`` near 3 keeps it at full
-            weight; k = 1 made Cauchy drop correct closures on gtsam's KITTI 00 VO data (docs/experiments.md).
+        robust_param: kernel width ``k`` in whitened units (residual / sigma); the default is
+            configs/slam/default.yaml's ``backend.robust_param``. A correct 6-dof closure has a
+            whitened norm around sqrt(6) ~ 2.4, so ``k`` near 3 keeps it at full weight while a
+            smaller ``k`` down-weights closures harder; on gtsam's KITTI 00 VO data Cauchy with
+            k = 1 dropped correct closures (docs/experiments.md).
         relinearize_threshold: iSAM2 relinearisation threshold.
     """
 
-    def __init__(self, robust: str = "cauchy", robust_param: float = 3.0,
+    def __init__(self, robust: str = "cauchy", robust_param: float = 1.0,
                  relinearize_threshold: float = 0.01) -> None:
         if robust not in ROBUST_KERNELS:
             raise ValueError(f"PoseGraph: robust must be one of {ROBUST_KERNELS}, got {robust!r}")

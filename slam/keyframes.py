@@ -18,10 +18,10 @@ class KeyframeCriteria:
         max_frames: at most this many frames between keyframes.
     """
 
-    max_parallax_px: float = 40.0
-    min_inlier_ratio: float = 0.25
-    min_inliers: int = 60
-    max_distance_ratio: float = 0.15
+    max_parallax_px: float = 80.0
+    min_inlier_ratio: float = 0.1
+    min_inliers: int = 35
+    max_distance_ratio: float = 0.25
     max_frames: int = 20
 
 

@@ -83,7 +83,7 @@ def grid_points(hw: tuple[int, int], step: int, border: int) -> np.ndarray:
 
 def detect_corners(image: np.ndarray, n: int = 1000, nms_radius: int = 3, border: int = 8,
                    quality: float = 1e-3, clahe: bool = True, cells: tuple[int, int] = (4, 8),
-                   min_keypoints: int = 100, grid_step: int = 16) -> np.ndarray:
+                   min_keypoints: int = 150, grid_step: int = 12) -> np.ndarray:
     """Shi-Tomasi corners with NMS and grid spreading; grid fill-in when the image is too flat.
 
     Args:
@@ -173,5 +173,5 @@ def detect(image: np.ndarray, dense: Optional[np.ndarray], method: str, **kw) ->
         kw = {k: v for k, v in kw.items() if k in ("n", "nms_radius", "border", "cells")}
         return detect_saliency(dense, **kw)
     if method == "grid":
-        return grid_points(image.shape[:2], int(kw.get("grid_step", 16)), int(kw.get("border", 8)))
+        return grid_points(image.shape[:2], int(kw.get("grid_step", 12)), int(kw.get("border", 8)))
     raise ValueError(f"unknown keypoint method {method!r}: use 'corners', 'saliency' or 'grid'")

@@ -116,8 +116,8 @@ class PlaceDatabase:
         except KeyError:
             raise KeyError(f"PlaceDatabase: no keyframe {kf_id} in session {session!r}") from None
 
-    def query(self, kf: Keyframe, exclude_recent: int = 10, top_k: int = 5, session: Optional[str] = None,
-              min_score: float = -1.0) -> list[tuple[int, float]]:
+    def query(self, kf: Keyframe, exclude_recent: int = 15, top_k: int = 5, session: Optional[str] = None,
+              min_score: float = 0.5) -> list[tuple[int, float]]:
         """Most similar stored keyframes, best first.
 
         Args:
@@ -219,8 +219,8 @@ def _match_depth(cf: FrameFeatures, kp: np.ndarray, idx: np.ndarray) -> np.ndarr
     return z
 
 
-def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable] = None, min_inliers: int = 30,
-                     ratio: float = 0.9, max_error_px: float = 3.0, min_inlier_ratio: float = 0.2,
+def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable] = None, min_inliers: int = 25,
+                     ratio: float = 1.0, max_error_px: float = 6.0, min_inlier_ratio: float = 0.3,
                      seed: int = 0) -> Optional[tuple[np.ndarray, int]]:
     """Geometric check of a retrieved place: match keypoints, PnP RANSAC on the candidate's depth.
 
@@ -229,7 +229,8 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
             depth map (``feats.depth``, for the rest). Both match their ``feats.place_descriptors``.
         matcher: ``match(desc_a, desc_b, kind=..., ratio=...) -> (K, 2)`` index pairs; defaults to slam.matching.match.
         min_inliers: fewer PnP inliers than this rejects the candidate.
-        ratio: Lowe ratio for the matcher.
+        ratio: Lowe ratio for the matcher (1.0: mutual nearest neighbours only; day/night
+            descriptors rarely pass Lowe's test).
         max_error_px: RANSAC inlier threshold in pixels of the query image.
         min_inlier_ratio: inliers over matches below this rejects it too (random matches reach a few %).
         seed: RANSAC seed.

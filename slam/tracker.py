@@ -50,7 +50,7 @@ class TrackerConfig:
     prefer_essential_ratio: float = 1.5
     max_depth: float = 80.0
     lost_after: int = 3
-    extra_edges: int = 2
+    extra_edges: int = 1
     init_min_parallax_px: float = 15.0
     init_min_points: int = 60
     init_max_frames: int = 30

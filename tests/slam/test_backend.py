@@ -57,9 +57,10 @@ def _trans_err(est: dict[int, np.ndarray] | list[np.ndarray], gt: list[np.ndarra
     return float(np.sqrt(np.mean([np.sum((e[:3, 3] - g[:3, 3]) ** 2) for e, g in zip(est, gt)])))
 
 
-def _build(gt, odo, robust="cauchy", loops=(), incremental=False) -> PoseGraph:
-    """Pose graph of a chain with dead-reckoning initial guesses, optional iSAM2 step per keyframe."""
-    pg = PoseGraph(robust=robust)
+def _build(gt, odo, robust="cauchy", loops=(), incremental=False, robust_param=None) -> PoseGraph:
+    """Pose graph of a chain with dead-reckoning initial guesses, optional iSAM2 step per keyframe
+    (``robust_param`` None: PoseGraph's default)."""
+    pg = PoseGraph(robust=robust) if robust_param is None else PoseGraph(robust=robust, robust_param=robust_param)
     init = _dead_reckoning(gt[0], odo)
     pg.add_keyframe(0, init[0], fixed=True)
     for j in range(1, len(gt)):
@@ -245,7 +246,9 @@ def test_kitti00_vo_smoke():
     n = len(poses)
     closures = [(i, i + 20, np.linalg.inv(poses[i]) @ poses[i + 20]) for i in range(0, n - 20, 20)]
     before = _trans_err(_dead_reckoning(poses[0], odo), poses)
-    pg = _build(poses, odo, loops=closures, incremental=True)
+    # all closures here are correct: a kernel width near 3 whitened units keeps them at full weight
+    # (the default, backend.robust_param's 1.0, down-weights them; see PoseGraph)
+    pg = _build(poses, odo, loops=closures, incremental=True, robust_param=3.0)
     pg.update()
     after = _trans_err(pg.optimize(), poses)
     print(f"KITTI 00 VO ({n} poses, {len(closures)} closures): RMSE {before:.2f} m -> {after:.2f} m")

@@ -75,7 +75,7 @@ def test_retrieval_finds_place_among_distractors():
         q = np.roll(maps[target], 2, axis=2) + rng.normal(scale=0.3, size=maps[target].shape).astype(np.float32)
         qkf = _kf(1000 + target, FrameFeatures(np.zeros((0, 2)), np.zeros((0, 16), np.float32), dense=_unit(q, 0)),
                   session="night")
-        res = db.query(qkf, exclude_recent=5, top_k=3, session="day")
+        res = db.query(qkf, exclude_recent=5, top_k=3, session="day", min_score=-1.0)  # ranking only, no floor
         hits += res[0][0] == target
         assert len(res) == 3 and res[0][1] >= res[1][1] >= res[2][1]
     print(f"synthetic retrieval top-1: {hits}/{places}")
