@@ -25,7 +25,8 @@ from .checkpoint import load_checkpoint, shipped_checkpoint
 from .cli import UsageError, check_out_file, existing_file, guarded, positive_float, positive_int
 from .config import validate
 from .device import pick_device
-from .export import export
+from .export import check_destination, export
+from .train import STOPPED, Trainer, build_data, resume_newest
 
 DEFAULT_STEPS = 200      # sized so that the shipped model finishes within 15 minutes on 2 CPU cores
 DEFAULT_LR = 5e-5        # a quarter of the training rate: adapt, do not retrain
@@ -45,17 +46,38 @@ def adapt_config(base: dict, sequence: str, checkpoint: Path, steps: int, lr: fl
     return validate(cfg)
 
 
+# What must match for a second call to continue a run folder instead of refusing it.
+SAME_RUN_KEYS = (("data", "sequences"), ("data", "data_root"), ("train", "init_from"), ("train", "lr"), ("seed",))
+
+
+def check_same_run(work: Path, cfg: dict) -> None:
+    """Refuse to continue ``work`` when it was started for another recording, model, rate or seed."""
+    try:
+        old = json.loads((work / "run.json").read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        raise UsageError(f"{work} holds a checkpoint but no readable run.json; remove the folder or choose "
+                         "another --out") from None
+    for keys in SAME_RUN_KEYS:
+        a, b = old, cfg
+        for k in keys:
+            a, b = a.get(k) if isinstance(a, dict) else None, b.get(k) if isinstance(b, dict) else None
+        if a != b:
+            raise UsageError(f"{work} is an adaptation run with {'.'.join(keys)} = {a!r}, not {b!r}; remove "
+                             "the folder to start over, or choose another --out")
+
+
 def adapt(sequence: str, out: Path, checkpoint: Path, steps: int = DEFAULT_STEPS, lr: float = DEFAULT_LR,
           seed: int = 0, data_root: str | None = None, device: str = "auto") -> dict:
     """Fine-tune and write the inference checkpoint ``out``; returns a summary."""
-    from .train import Trainer, build_data, resume_newest
-
     base = load_checkpoint(checkpoint)["config"]
     cfg = adapt_config(base, sequence, checkpoint, steps, lr, seed, data_root)
     work = Path(str(out) + ".run")
+    resuming = (work / "checkpoints" / "last.pt").is_file()
+    if resuming:
+        check_same_run(work, cfg)
     data = build_data(cfg, data_root)
     trainer = Trainer(cfg, work, pick_device(device), data)
-    if (work / "checkpoints" / "last.pt").is_file():
+    if resuming:
         resume_newest(trainer, work / "checkpoints")
     else:
         work.mkdir(parents=True, exist_ok=True)
@@ -64,8 +86,7 @@ def adapt(sequence: str, out: Path, checkpoint: Path, steps: int = DEFAULT_STEPS
                                                "tool": "defeat.adapt", "triplets": len(data)}, indent=2))
     print(f"adapting {checkpoint} on {sequence} ({len(data)} triplets at {cfg['data']['size'][0]}x"
           f"{cfg['data']['size'][1]}), {steps} steps; run folder {work}", file=sys.stderr)
-    trainer.run(steps)
-    if trainer.step < steps:  # stopped by a signal: the run folder holds the step reached
+    if not trainer.run(steps):  # stopped by a signal: the run folder holds the step reached
         return {"step": trainer.step, "finished": False, "run": str(work)}
     summary = export(work / "checkpoints" / "last.pt", out)
     return {**summary, "finished": True, "run": str(work), "out": str(out)}
@@ -95,11 +116,16 @@ def _main(args: argparse.Namespace) -> int:
     if checkpoint is None:
         raise UsageError("no --checkpoint given and no shipped model in defeat/assets (demo_xdomain.pt, demo.pt)")
     out = check_out_file(Path(args.out))
+    if out.resolve() == Path(checkpoint).resolve():
+        raise UsageError(f"--out {out} is the model adapted from; write the result elsewhere")
+    check_destination(Path(str(out) + ".run") / "checkpoints" / "last.pt", out)  # no training checkpoint, no foreign file
+    # a folder is stored by absolute path, so that the run can be continued from another directory
+    sequence = str(Path(args.sequence).resolve()) if Path(args.sequence).is_dir() else args.sequence
     torch.manual_seed(args.seed)
-    r = adapt(args.sequence, out, Path(checkpoint), args.steps, args.lr, args.seed, args.data_root, args.device)
+    r = adapt(sequence, out, Path(checkpoint), args.steps, args.lr, args.seed, args.data_root, args.device)
     if not r["finished"]:
         print(f"stopped at step {r['step']} of {args.steps}; run the same command again to continue", file=sys.stderr)
-        return 0
+        return STOPPED
     print(f"wrote {r['out']} (step {r['step']}, {r['bytes'] / 1e6:.1f} MB); use it with "
           f"python -m slam.run --checkpoint {r['out']}", file=sys.stderr)
     return 0

@@ -183,10 +183,18 @@ def pair_sums(feats: torch.Tensor, images: torch.Tensor, depths: torch.Tensor, K
     return {"wins": wins, "considered": considered, "feat": f_err.double(), "photo": p_err.double(), "pixels": pixels}
 
 
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """0-based ranks of a 1-D sample, tied values sharing the mean of their ranks."""
+    values, counts = np.unique(x, return_counts=True)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return (starts + (counts - 1) / 2.0)[np.searchsorted(values, x)]
+
+
 def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
-    """Spearman's rank correlation of two 1-D samples (ties broken by position)."""
-    ra = np.argsort(np.argsort(a)).astype(np.float64)
-    rb = np.argsort(np.argsort(b)).astype(np.float64)
+    """Spearman's rank correlation of two 1-D samples, ties at their mean rank (0 if either is constant:
+    a flat depth map must not inherit the order of the pixels it was read in)."""
+    ra = average_ranks(np.asarray(a, np.float64))
+    rb = average_ranks(np.asarray(b, np.float64))
     ra -= ra.mean()
     rb -= rb.mean()
     den = np.sqrt((ra * ra).sum() * (rb * rb).sum())

@@ -199,16 +199,25 @@ class Trainer:
         return logged
 
     # -- the loop ----------------------------------------------------------------------
-    def run(self, max_steps: int) -> None:
-        t = self.cfg["train"]
+    def run(self, max_steps: int) -> bool:
+        """Train to ``max_steps``; False when a signal stopped it first (the step reached is saved)."""
         log_path = self.out / "metrics.jsonl"
         if self.rank == 0:
             truncate_log(log_path, self.step)
+        stop = StopRequest(enabled=self.world == 1)
+        with stop:
+            self._loop(max_steps, log_path, stop)
+        if stop.requested:
+            print(f"stopped by signal {stop.requested} at step {self.step}; saved "
+                  f"{self.out / 'checkpoints' / 'last.pt'} (continue with --resume)", file=sys.stderr)
+        return stop.requested is None
+
+    def _loop(self, max_steps: int, log_path: Path, stop: "StopRequest") -> None:
+        t = self.cfg["train"]
         bar = tqdm(total=max_steps, initial=self.step, disable=self.rank != 0, dynamic_ncols=True,
                    desc="train", file=sys.stderr)
         last = time.perf_counter()
-        stop = StopRequest(enabled=self.world == 1)
-        with stop, open(log_path, "a") if self.rank == 0 else open(os.devnull, "w") as log:
+        with open(log_path, "a") if self.rank == 0 else open(os.devnull, "w") as log:
             while self.step < max_steps and not stop.requested:
                 logged = self.train_step()
                 if logged is None:
@@ -234,9 +243,9 @@ class Trainer:
         bar.close()
         if self.step % t["ckpt_every"] != 0:
             self.save()
-        if stop.requested:
-            print(f"stopped by signal {stop.requested} at step {self.step}; saved "
-                  f"{self.out / 'checkpoints' / 'last.pt'} (continue with --resume)", file=sys.stderr)
+
+
+STOPPED = 75  # exit status of a run stopped by a signal before max_steps (EX_TEMPFAIL: resume it)
 
 
 class StopRequest:
@@ -261,12 +270,16 @@ class StopRequest:
     def __enter__(self) -> "StopRequest":
         if self.enabled:
             for sig in (signal.SIGTERM, signal.SIGINT):
-                self._previous[sig] = signal.signal(sig, self._handle)
+                if signal.getsignal(sig) is signal.SIG_IGN:  # e.g. SIGINT of a background job: stays ignored
+                    continue
+                previous = signal.signal(sig, self._handle)
+                self._previous[sig] = signal.SIG_DFL if previous is None else previous
         return self
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        self._previous.clear()
 
 
 def truncate_log(path: Path, step: int) -> None:
@@ -456,7 +469,8 @@ def _main(args: argparse.Namespace) -> int:
         print(f"training on {what} at {cfg['data']['size'][0]}x{cfg['data']['size'][1]}, "
               f"{world} process(es) on {device}; writing {out}", file=sys.stderr)
     started = trainer.step
-    trainer.run(cfg["train"]["max_steps"])
+    if not trainer.run(cfg["train"]["max_steps"]):
+        return STOPPED
     if rank == 0:
         # no step run and none saved (already at max_steps): the state is the one resumed from
         saved = trainer.step != started or trainer.step % cfg["train"]["ckpt_every"] != 0

@@ -259,8 +259,15 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
     ``bare_fps(size)`` times the bare forward at another (h, w) (default: ``defeat.profile --size``).
     """
     if bare_fps is None:
+        pose_s = profile.get("forward", {}).get("pose_s_per_batch")
+
         def bare_fps(size):
-            return section_profile(ctx, list(size)).get("forward", {}).get("all_nets_fps")
+            # DispNet and FeatNet at the working size, PoseNet at its trained size (as slam.run runs them)
+            fwd = section_profile(ctx, list(size)).get("forward", {})
+            dense = fwd.get("disp_feat_s_per_batch")
+            if dense is None or pose_s is None:
+                return None
+            return ctx.cfg.profile_batch / (dense + pose_s)
     res: dict = {"profile": profile}
     fwd, train = profile.get("forward", {}), profile.get("train", {})
     res["nets_fps"] = fwd.get("all_nets_fps")
@@ -279,7 +286,11 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
     for v in slam.values():
         size = tuple(v.get("working_size") or res["nets_size"] or ())
         if size and size not in bare:
-            bare[size] = bare_fps(size)
+            try:
+                bare[size] = bare_fps(size)
+            except (StepError, ValueError, OSError, KeyError) as exc:  # one failed timing must not end the bench
+                bare[size] = None
+                res.setdefault("bare_errors", {})["x".join(map(str, size))] = f"{type(exc).__name__}: {exc}"
     res["bare_fps_at"] = {"x".join(map(str, k)): f for k, f in bare.items() if k}
     res["slam_over_nets"] = {}
     for k, v in slam.items():
@@ -315,7 +326,12 @@ def same_place_probe(positions: np.ndarray, early: int, late_from: int, window: 
     """
     n = len(positions)
     last = n - window
-    if not 1 <= early <= n or late_from > last:
+    if not window < early <= n:
+        raise ValueError(f"early probe {early} must lie in ({window}, {n}] (window {window}, {n} frames)")
+    if late_from <= early + 2 * window:
+        raise ValueError(f"late probes start at frame {late_from}, within two windows ({window}) of the early "
+                         f"probe {early}: the two windows would overlap")
+    if late_from > last:
         raise ValueError(f"a drive of {n} frames has no frame in [{late_from}, {last}] for the late probe "
                          f"(early probe {early}, window {window}); drive longer")
     cand = np.arange(late_from, last + 1)

@@ -213,16 +213,18 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
 
     def prepare(start: int):
         """Decode, resize and extract one chunk (in the prefetch worker when ``frontend.prefetch`` > 0)."""
-        t = time.perf_counter()
         loaded = _load_chunk(seq, list(range(start, min(n, start + chunk))), hw)
         good = [(i, img) for i, img, _ in loaded if img is not None]
-        # Prefetching, the network has one core and tracking the other; serially, the network gets both.
-        with _threads(1 if ahead else net_threads):
+        # Prefetching, tracking keeps one core and the network the rest (torch's intra-op thread count is
+        # per thread once set); serially, the network gets every core.
+        with _threads(max(1, net_threads - 1) if ahead else net_threads):
             feats = dict(zip([i for i, _ in good], source.extract([img for _, img in good]))) if good else {}
-        return loaded, good, feats, time.perf_counter() - t
+        return loaded, good, feats
 
-    for loaded, good, feats, t_extract in prefetched(prepare, range(0, n, chunk), ahead):
+    t_waited = time.perf_counter()
+    for loaded, good, feats in prefetched(prepare, range(0, n, chunk), ahead):
         t_chunk = time.perf_counter()
+        waited = t_chunk - t_waited  # serial: the whole extraction; prefetched: only what tracking did not hide
         priors = {}
         mode = cfg["frontend"]["posenet_prior"]
         if source.has_prior and mode == "always" and tracker is not None and tracker.ref is not None and good:
@@ -231,8 +233,9 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
             priors = {i: (tracker.ref.kf_id, P[k]) for k, (i, _) in enumerate(good)}
         elif source.has_prior and mode == "on_failure":
             priors = {i: _lazy_prior(source, lambda: tracker, img) for i, img in good}
-        # per-frame share of the chunk's work: extraction (overlapped with tracking when prefetching) and priors
-        shared = (t_extract + time.perf_counter() - t_chunk) / max(len(loaded), 1)
+        # per-frame share of the caller's wall time outside tracking (waiting for the chunk, priors), so that
+        # the frame times add up to the run's time in both modes
+        shared = (waited + time.perf_counter() - t_chunk) / max(len(loaded), 1)
         for i, img, warn in loaded:
             t_frame = time.perf_counter()
             if tracker is None:
@@ -256,6 +259,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
         el = time.perf_counter() - t0
         bar.set_postfix(fps=f"{bar.n / max(el, 1e-9):.1f}", kf=len(tracker.keyframes) if tracker else 0,
                         lost=tracker.n_failures if tracker else 0)
+        t_waited = time.perf_counter()
     bar.close()
     if tracker is None or not tracker.keyframes:
         raise ValueError(f"sequence {seq.name}: no frame of the first {n} had enough keypoints "

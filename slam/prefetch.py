@@ -37,16 +37,16 @@ def prefetched(produce: Callable[[T], R], items: Iterable[T], ahead: int = 1) ->
     pending: deque[Future] = deque()
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="slam-prefetch") as pool:
         try:
-            for x in it:
+            for x in it:  # the first item and ``ahead`` after it
                 pending.append(pool.submit(produce, x))
                 if len(pending) > ahead:
                     break
             while pending:
                 result = pending.popleft().result()
+                yield result  # while the caller holds this one, ``ahead`` more are in flight
                 nxt = next(it, _END)
                 if nxt is not _END:
                     pending.append(pool.submit(produce, nxt))
-                yield result
         finally:
             for f in pending:  # the caller stopped early or a chunk failed: drop work not yet started
                 f.cancel()

@@ -73,3 +73,18 @@ def test_missing_sequence_is_named(start, tmp_path, capsys):
 
 def test_shipped_model_exists():
     assert shipped_checkpoint() is not None and shipped_checkpoint().name == "demo_xdomain.pt"
+
+
+def test_refuses_to_continue_another_run_or_overwrite_its_model(recording, start, tmp_path, capsys):
+    out = tmp_path / "a.pt"
+    args = ["--sequence", str(recording), "--checkpoint", str(start), "--out", str(out), "--steps", "1", "--device", "cpu"]
+    assert main(args) == 0
+    assert main(args[:-4] + ["--lr", "1e-3", "--steps", "2", "--device", "cpu"]) != 0  # another rate: refused
+    assert "train.lr" in capsys.readouterr().err
+    assert load_checkpoint(out)["extra"]["train_step"] == 1
+    assert main(["--sequence", str(recording), "--checkpoint", str(start), "--out", str(start)]) != 0
+    assert "adapted from" in capsys.readouterr().err
+    foreign = tmp_path / "notes.pt"
+    foreign.write_bytes(b"not a checkpoint")
+    assert main(["--sequence", str(recording), "--checkpoint", str(start), "--out", str(foreign)]) != 0
+    assert foreign.read_bytes() == b"not a checkpoint"

@@ -129,3 +129,8 @@ def test_rank_correlation_agrees_with_scipy():
     assert rho == pytest.approx(1.0) and rel == pytest.approx(0.0, abs=1e-12)
     rho, _ = depth_scores(1.0 / gt, gt)
     assert rho == pytest.approx(-1.0)
+    # a flat prediction carries no order, whatever order its pixels are read in (rows: near to far)
+    rows = np.repeat(np.linspace(80, 3, 12)[:, None], 20, axis=1)
+    assert depth_scores(np.full_like(rows, 0.1), rows)[0] == 0.0
+    ties = np.array([1.0, 2.0, 2.0, 3.0, 3.0, 3.0])
+    assert rank_correlation(ties, ties[::-1]) == pytest.approx(spearmanr(ties, ties[::-1]).correlation, abs=1e-12)

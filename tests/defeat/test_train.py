@@ -214,7 +214,7 @@ def test_sigterm_saves_the_step_it_reached(tmp_path, data_root):
         time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=240)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 75, err[-2000:]  # stopped before max_steps: "resume me", not "done"
     steps = len(log.read_text().splitlines())
     assert 2 <= steps < 500 and "stopped by signal" in err
     assert _state(out / "checkpoints" / "last.pt")["step"] == steps

@@ -303,3 +303,18 @@ def test_late_probe_is_the_same_place_on_a_later_lap():
     assert late == best
     with pytest.raises(ValueError, match="drive longer"):
         same_place_probe(centres, early=5, late_from=128, window=4)
+    with pytest.raises(ValueError, match="overlap"):
+        same_place_probe(centres, early=5, late_from=12, window=4)
+
+
+def test_a_failed_bare_timing_leaves_the_rest_of_the_speed_section():
+    from eval.bench_runner import StepError
+
+    profile = {"size": [96, 320], "forward": {"all_nets_fps": 10.0}, "train": {}}
+    acc = {"a": {"defeat": {"fps": 2.0, "working_size": [192, 640]}}}
+
+    def fails(size):
+        raise StepError("defeat.profile exited 1")
+
+    s = section_speed(None, profile, acc, bare_fps=fails)
+    assert s["slam_over_nets"] == {} and "192x640" in s["bare_errors"]

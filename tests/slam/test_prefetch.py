@@ -23,8 +23,8 @@ def test_look_ahead_is_bounded():
     gen = prefetched(lambda x: started.append(x) or x, range(10), ahead=2)
     assert next(gen) == 0
     time.sleep(0.05)
-    # item 0 consumed; at most items 1..3 (the current one's successors up to ``ahead`` + 1) were started
-    assert max(started) <= 3
+    # the caller holds item 0: at most ``ahead`` items after it (1 and 2) were started
+    assert max(started) <= 2
     gen.close()
 
 
