@@ -46,6 +46,11 @@ def adapt_config(base: dict, sequence: str, checkpoint: Path, steps: int, lr: fl
     return validate(cfg)
 
 
+def run_folder(out: Path) -> Path:
+    """Where the adaptation run behind the inference checkpoint ``out`` keeps its log and checkpoints."""
+    return Path(str(out) + ".run")
+
+
 # What must match for a second call to continue a run folder instead of refusing it.
 SAME_RUN_KEYS = (("data", "sequences"), ("data", "data_root"), ("train", "init_from"), ("train", "lr"), ("seed",))
 
@@ -71,7 +76,7 @@ def adapt(sequence: str, out: Path, checkpoint: Path, steps: int = DEFAULT_STEPS
     """Fine-tune and write the inference checkpoint ``out``; returns a summary."""
     base = load_checkpoint(checkpoint)["config"]
     cfg = adapt_config(base, sequence, checkpoint, steps, lr, seed, data_root)
-    work = Path(str(out) + ".run")
+    work = run_folder(out)
     resuming = (work / "checkpoints" / "last.pt").is_file()
     if resuming:
         check_same_run(work, cfg)
@@ -118,7 +123,7 @@ def _main(args: argparse.Namespace) -> int:
     out = check_out_file(Path(args.out))
     if out.resolve() == Path(checkpoint).resolve():
         raise UsageError(f"--out {out} is the model adapted from; write the result elsewhere")
-    check_destination(Path(str(out) + ".run") / "checkpoints" / "last.pt", out)  # no training checkpoint, no foreign file
+    check_destination(run_folder(out) / "checkpoints" / "last.pt", out)  # no training checkpoint, no foreign file
     # a folder is stored by absolute path, so that the run can be continued from another directory
     sequence = str(Path(args.sequence).resolve()) if Path(args.sequence).is_dir() else args.sequence
     torch.manual_seed(args.seed)

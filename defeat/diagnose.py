@@ -244,7 +244,8 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
         T_b_a = torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
         sums.append(pair_sums(feats[ab], images[ab], depths[ab], K, T_b_a, alpha))
     # Depth and pose are scored at the trained size: a --size for FeatNet may be too small for DispNet.
-    g_images, g_depths = load_frames(seq, idx, pred.trained_size)
+    same = tuple(size) == tuple(pred.trained_size)
+    g_images, g_depths = (images, depths) if same else load_frames(seq, idx, pred.trained_size)
     run_size = pred.input_size
     pred.set_input_size(None)
     try:

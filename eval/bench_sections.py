@@ -283,8 +283,8 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
     # Each SLAM run is compared with the bare networks at its own working size (the networks may run at
     # another size than they were trained at), timed once per distinct size.
     bare = {tuple(res["nets_size"] or ()): res["nets_fps"]}
-    for v in slam.values():
-        size = tuple(v.get("working_size") or res["nets_size"] or ())
+    size_of = {k: tuple(v.get("working_size") or res["nets_size"] or ()) for k, v in slam.items()}
+    for size in size_of.values():
         if size and size not in bare:
             try:
                 bare[size] = bare_fps(size)
@@ -294,7 +294,7 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
     res["bare_fps_at"] = {"x".join(map(str, k)): f for k, f in bare.items() if k}
     res["slam_over_nets"] = {}
     for k, v in slam.items():
-        f = bare.get(tuple(v.get("working_size") or res["nets_size"] or ()))
+        f = bare.get(size_of[k])
         if f:
             res["slam_over_nets"][k] = v["fps"] / f
     return res
