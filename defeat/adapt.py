@@ -20,9 +20,10 @@ from pathlib import Path
 
 import torch
 
+from common.cli import UsageError, check_out_file, existing_file, guarded, positive_float, positive_int
+
 from . import __version__
 from .checkpoint import load_checkpoint, shipped_checkpoint
-from .cli import UsageError, check_out_file, existing_file, guarded, positive_float, positive_int
 from .config import validate
 from .device import pick_device
 from .export import check_destination, export

@@ -40,6 +40,8 @@ import cv2
 import numpy as np
 import torch
 
+from eval.depth import compute_depth_metrics
+
 from . import __version__
 from .checkpoint import CheckpointError
 from .config import ConfigError
@@ -202,11 +204,17 @@ def rank_correlation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, max_depth: float = MAX_EVAL_DEPTH) -> tuple[float, float]:
-    """(Spearman, median-scaled abs_rel) of one (h, w) depth map against the ground truth."""
+    """(Spearman, median-scaled abs_rel) of one (h, w) depth map against the ground truth.
+
+    abs_rel follows the bench's protocol (:func:`eval.depth.compute_depth_metrics`, no crop: the prediction
+    is clipped to the evaluated range after median scaling), so the two report the same figure.
+    """
     m = (gt_depth > 0) & (gt_depth < max_depth) & np.isfinite(pred_depth)
-    p, t = pred_depth[m].astype(np.float64), gt_depth[m].astype(np.float64)
-    p = p * np.median(t) / np.median(p)
-    return rank_correlation(p, t), float(np.mean(np.abs(p - t) / t))
+    rho = rank_correlation(pred_depth[m], gt_depth[m])
+    safe = np.where(np.isfinite(pred_depth), pred_depth, 1.0)  # non-finite pixels lie outside the scored set
+    rel = compute_depth_metrics(np.where(m, safe, 1.0), np.where(m, gt_depth, 0.0), crop=None,
+                                max_depth=max_depth)["abs_rel"]
+    return rho, rel
 
 
 def geometry_scores(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, pairs: list[tuple[int, int]],

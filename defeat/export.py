@@ -16,8 +16,9 @@ import hashlib
 import sys
 from pathlib import Path
 
+from common.cli import UsageError, check_out_file, guarded
+
 from .checkpoint import CheckpointError, load_checkpoint, make_checkpoint, save_atomic
-from .cli import UsageError, check_out_file, guarded
 
 
 def export(src: Path, dst: Path) -> dict:

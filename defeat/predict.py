@@ -24,9 +24,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from common.cli import check_writable_dir, foreign_entries, guarded, positive_int, refuse_foreign, replace_dir, staged_dir
+
 from . import __version__
 from .checkpoint import load_checkpoint, load_model_state
-from .cli import check_writable_dir, foreign_entries, guarded, positive_int, refuse_foreign, replace_dir, staged_dir
 from .config import validate
 from .data.errors import DatasetError
 from .data.image_io import read_image

@@ -24,10 +24,11 @@ import torch.distributed as dist
 import yaml
 from tqdm import tqdm
 
+from common.cli import UsageError, check_writable_dir, existing_file, guarded, positive_int
+
 from . import __version__
 from .checkpoint import (CheckpointError, IncompatibleCheckpoint, check_compatible, load_checkpoint,
                          load_model_state, make_checkpoint, require_resumable, save_atomic)
-from .cli import UsageError, check_writable_dir, existing_file, guarded, positive_int
 from .config import load_config
 from .data.aligned import AlignedPairs
 from .device import pick_device

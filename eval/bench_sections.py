@@ -18,7 +18,7 @@ FRONTENDS = ("defeat", "orb", "sift", "xfeat", "posenet")  # xfeat: slam.run nee
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
 FRAME_TIME_KEYS = ("frame_seconds", "frame_times", "per_frame_seconds")
 # the SLAM config each (sequence, front end) runs with in the accuracy section: the ones the README's
-# KITTI numbers come from; everything else runs on configs/slam/default.yaml
+# KITTI numbers come from; everything else runs on the defaults (slam.schema)
 SLAM_CONFIGS = {("kitti_07", "sift"): "kitti_sift.yaml", ("kitti_07", "orb"): "kitti.yaml"}
 SLAM_CONFIG_DIR = REPO / "configs" / "slam"
 FRAME_TIME_FILES = ("frame_times.txt", "frame_seconds.txt", "timings.txt")
@@ -217,7 +217,7 @@ def section_accuracy(ctx: BenchContext) -> dict:
                 ctx, sequence, fe, ctx.work / "accuracy" / name / fe, ck, max_frames, log=f"slam_{name}_{fe}",
                 extra=extra)))
             if "error" not in row[fe]:
-                row[fe]["config"] = config.name if config is not None else "default.yaml"
+                row[fe]["config"] = config.name if config is not None else "defaults"
         if name == "kitti_07":
             row.update({f"reference_{f}": guarded(reference_run, ctx, f, max_frames)
                         for f in ("sift", "orb") if f in ctx.frontends})

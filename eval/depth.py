@@ -22,7 +22,8 @@ from typing import Iterable
 
 import numpy as np
 
-from .cli import guarded, nonneg_float, positive_float
+from common.cli import guarded, nonneg_float, positive_float
+
 from .errors import EvalInputError
 
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")

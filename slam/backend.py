@@ -88,7 +88,7 @@ class PoseGraph:
     Args:
         robust: kernel of loop / cross-session closures: "cauchy", "huber" or "none".
         robust_param: kernel width ``k`` in whitened units (residual / sigma); the default is
-            configs/slam/default.yaml's ``backend.robust_param``. A correct 6-dof closure has a
+            the config's ``backend.robust_param`` (slam.schema). A correct 6-dof closure has a
             whitened norm around sqrt(6) ~ 2.4, so ``k`` near 3 keeps it at full weight while a
             smaller ``k`` down-weights closures harder; on gtsam's KITTI 00 VO data Cauchy with
             k = 1 dropped correct closures (docs/experiments.md).

@@ -1,68 +1,30 @@
-"""SLAM run configuration: YAML file + dotted ``key=value`` overrides, every key checked.
+"""The SLAM run's config: the typed schema (:mod:`slam.schema`), a YAML preset, ``--set key=value``.
 
-Keys and types come from configs/slam/default.yaml (the schema); :data:`BOUNDS` gives each numeric
-or enumerated key what it may hold (ratios in (0, 1], counts >= 1, thresholds > 0, ...), so a bad
-value stops the run before any work with the key, the value and what is allowed.
+Keys, types and defaults come from :class:`slam.schema.SlamConfig` through the project's one loader
+(:mod:`common.config`); :data:`BOUNDS` gives each numeric key what it may hold (ratios in (0, 1],
+counts >= 1, thresholds > 0, ...), so a bad value stops the run before any work with the key, the value
+and what is allowed. ``python -m slam.config [--config F] [--set k=v ...]`` prints the resolved YAML.
 """
 from __future__ import annotations
 
-import copy
+import argparse
 import math
+import sys
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import yaml
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "slam" / "default.yaml"
+from common.cli import guarded
+from common.config import ConfigError, build, load
 
+from .schema import FRONTEND_KINDS, SlamConfig
 
-def _merge(base: dict, upd: dict, prefix: str = "") -> dict:
-    out = copy.deepcopy(base)
-    for k, v in upd.items():
-        key = f"{prefix}{k}"
-        if k not in out:
-            raise ValueError(f"unknown config key {key!r} (known here: {', '.join(sorted(out))})")
-        if isinstance(out[k], dict):
-            if not isinstance(v, dict):
-                raise ValueError(f"config key {key!r} is a section; give {key}.SUBKEY=VALUE")
-            out[k] = _merge(out[k], v, key + ".")
-        else:
-            out[k] = _checked(key, out[k], v)
-    return out
-
-
-def _checked(key: str, default: Any, value: Any) -> Any:
-    """``value`` if it has the default's type (ints pass for floats; a null default takes anything).
-
-    Why: YAML reads ``1e9`` as a string and ``yes`` as a bool; such a value would otherwise fail
-    deep inside the tracker with a message that does not name the key.
-    """
-    if default is None or value is None:
-        return value
-    if isinstance(default, bool) or isinstance(value, bool):
-        ok = isinstance(default, bool) and isinstance(value, bool)
-    elif isinstance(default, (int, float)):
-        ok = isinstance(value, (int, float)) and (isinstance(default, float) or isinstance(value, int))
-    else:
-        ok = isinstance(value, type(default))
-    if not ok:
-        hint = " (YAML reads 1e9 as text: write 1.0e9)" if isinstance(value, str) and isinstance(default, (int, float)) else ""
-        raise ValueError(f"config key {key!r} expects type {type(default).__name__} (default {default!r}), "
-                         f"got {value!r} of type {type(value).__name__}{hint}")
-    return float(value) if isinstance(default, float) else value
-
+__all__ = ["BOUNDS", "ConfigError", "FRONTEND_KINDS", "SlamConfig", "check_ranges", "load_config", "typed"]
 
 Check = tuple[Callable[[Any], bool], str]
-# The front ends slam.frontend.build_source can build (kept here so the config check needs no torch).
-FRONTEND_KINDS = ("defeat", "orb", "sift", "xfeat")
-
-
 def _num(test: Callable[[float], bool], text: str) -> Check:
     return (lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and test(v), text)
-
-
-def _choice(*options: str) -> Check:
-    return (lambda v: v in options, "one of " + ", ".join(options))
 
 
 def _ints(n: int, test: Callable[[int], bool], text: str, nullable: bool = False) -> Check:
@@ -84,19 +46,16 @@ CELLS = _ints(2, lambda x: x >= 1, "[rows, cols], integers >= 1")
 SIGMAS = (lambda v: isinstance(v, list) and len(v) == 6 and all(POS[0](x) for x in v),
           "six finite numbers > 0 (rotation rad x3, translation x3)")
 
-# What each key may hold; test_config checks that every numeric key of default.yaml has an entry.
+# What each numeric key may hold (choices are the schema's Literal types); a test checks that every
+# numeric key of the schema has an entry.
 BOUNDS: dict[str, Check] = {
     "seed": COUNT0,
-    "frontend.kind": _choice(*FRONTEND_KINDS),
     "frontend.chunk": COUNT,
     "frontend.prefetch": COUNT0,
-    "frontend.posenet_prior": _choice("on_failure", "always"),
-    "frontend.device": _choice("auto", "cpu", "cuda"),
     "frontend.size": _ints(2, lambda x: x >= 8, "[h, w], integers >= 8", nullable=True),
     "frontend.max_width": _num(lambda v: v >= 8, "an integer >= 8"),
     "frontend.net_size": _ints(2, lambda x: x >= 32 and x % 32 == 0, "[h, w], positive multiples of 32",
                                nullable=True),
-    "frontend.keypoints.method": _choice("corners", "saliency", "grid"),
     "frontend.keypoints.n": COUNT,
     "frontend.keypoints.nms_radius": COUNT0,
     "frontend.keypoints.border": COUNT0,
@@ -156,7 +115,6 @@ BOUNDS: dict[str, Check] = {
     "rotation_factors.ratio": RATIO,
     "rotation_factors.ransac_px": POS,
     "rotation_factors.min_inliers": COUNT,
-    "backend.robust": _choice("cauchy", "huber", "none"),
     "backend.robust_param": POS,
     "backend.prior_sigmas": SIGMAS,
     "backend.reference_prior_sigmas": SIGMAS,
@@ -197,49 +155,46 @@ def check_ranges(cfg: dict) -> dict:
     for key, (ok, allowed) in BOUNDS.items():
         value = _get(cfg, key)
         if not ok(value):
-            raise ValueError(f"config key {key!r} = {value!r}: must be {allowed}")
+            raise ConfigError(f"config key {key!r} = {value!r}: must be {allowed}")
     for small, large, equal_ok, why in ORDERED:
         a, b = _get(cfg, small), _get(cfg, large)
         if a > b or (a == b and not equal_ok):
-            raise ValueError(f"config keys {small!r} = {a!r} and {large!r} = {b!r}: need {small} "
+            raise ConfigError(f"config keys {small!r} = {a!r} and {large!r} = {b!r}: need {small} "
                              f"{'<=' if equal_ok else '<'} {large} ({why})")
     return cfg
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> dict:
-    """Defaults, then the file ``path`` (keys must exist in the defaults), then ``overrides``.
+    """The schema's defaults, then the YAML preset ``path``, then ``overrides``; plain nested data.
 
     Args:
-        path: a YAML file, or None for configs/slam/default.yaml alone.
+        path: a YAML file of overrides (configs/slam/*.yaml), or None for the defaults alone.
         overrides: ``"a.b=value"`` strings; the value is parsed as YAML (``true``, ``3``, ``[1, 2]``).
 
     Raises:
-        ValueError naming the key that does not exist, the override that is malformed or the value
-        outside its range (:data:`BOUNDS`).
+        ConfigError (a ValueError) naming the key that does not exist, the override that is malformed
+        or the value of the wrong type or outside its range (:data:`BOUNDS`).
     """
-    if not DEFAULT_CONFIG.is_file():
-        raise FileNotFoundError(f"default SLAM config {DEFAULT_CONFIG} is missing from the installation")
-    cfg = yaml.safe_load(DEFAULT_CONFIG.read_text())
-    if path is not None and Path(path).resolve() != DEFAULT_CONFIG:
-        p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"config file {p} not found")
-        try:
-            upd = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ValueError(f"config file {p} is not valid YAML: {e}") from None
-        if not isinstance(upd, dict):
-            raise ValueError(f"config file {p} must hold a mapping of sections, got {type(upd).__name__}")
-        cfg = _merge(cfg, upd)
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects key=value, got {item!r}")
-        try:
-            nested: Any = yaml.safe_load(value)
-        except yaml.YAMLError as e:
-            raise ValueError(f"--set {item!r}: the value is not valid YAML ({str(e).splitlines()[0]})") from None
-        for part in reversed(key.strip().split(".")):
-            nested = {part: nested}
-        cfg = _merge(cfg, nested)
-    return check_ranges(cfg)
+    return check_ranges(load(SlamConfig, path, overrides))
+
+
+def typed(cfg: dict) -> SlamConfig:
+    """The :class:`SlamConfig` of a resolved config (each stage takes its section from it)."""
+    return build(SlamConfig, cfg)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m slam.config", description="Print the resolved SLAM config as YAML.")
+    p.add_argument("--config", default=None, help="YAML preset (configs/slam/*.yaml); default: the schema's defaults")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    a = p.parse_args(argv)
+    return guarded(lambda: _print(load_config(a.config, a.overrides)))
+
+
+def _print(cfg: dict) -> int:
+    sys.stdout.write(yaml.safe_dump(cfg, sort_keys=False))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

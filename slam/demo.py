@@ -14,7 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from defeat.cli import positive_int
+
+from common.cli import positive_int
 
 from . import run
 

@@ -10,6 +10,8 @@ from typing import Optional
 import numpy as np
 import pycolmap
 
+from .schema import TrackerConfig
+
 
 def colmap_camera(K: np.ndarray, hw: tuple[int, int]) -> pycolmap.Camera:
     """A PINHOLE pycolmap camera for intrinsics ``K`` (3, 3) of an (h, w) image."""
@@ -45,7 +47,7 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # ratios of the learned front end at 192x640, the essential matrix took a large share of the run.
 # 20000 samples find a 20 %-inlier model with 99.8 % chance, and left the classical runs unchanged;
 # 5000 did not (docs/experiments.md).
-RANSAC_MAX_TRIALS = 20000
+RANSAC_MAX_TRIALS = TrackerConfig().ransac_max_trials
 
 
 def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:

@@ -16,33 +16,14 @@ keyframe stay where the pose graph put them (gauge and scale).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Optional
 
 import numpy as np
 
 from .local_ba import LocalBAConfig, bundle_adjust, gather_tracks, observation_errors, summarise, write_back
+from .schema import GlobalBAConfig
 from .types import Keyframe
-
-
-@dataclass
-class GlobalBAConfig:
-    """Final adjustment (configs/slam/default.yaml, section ``global_ba``)."""
-
-    enabled: bool = True
-    iterations: int = 15
-    held: int = 2            # live keyframes held at their pose-graph poses (>= 2: monocular scale) ...
-    held_at: float = 0.0     # ... starting this far into the run (fraction of the live keyframes; 0: the first ones)
-    min_shared: int = 20     # keyframe pairs observing this many common tracks drop their pose-graph edge
-    max_keyframes: int = 400  # longer runs keep the pose-graph result (cost grows with the track count)
-    after_merge: bool = False  # also after a session merge (see slam.pipeline._global_adjust for why not)
-    refine_focal: bool = False  # also estimate the focal length (self-calibration); the keyframes get the new K
-    focal_passes: int = 1       # with refine_focal: whole runs, each from the last one's focal (slam.pipeline.run_self_calibrated)
-
-    def applies(self, n_keyframes: int) -> bool:
-        """Whether a run of ``n_keyframes`` live keyframes gets the adjustment (more than the held ones,
-        at most ``max_keyframes``)."""
-        return self.enabled and self.held < n_keyframes <= self.max_keyframes
 
 
 def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:

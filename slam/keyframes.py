@@ -1,28 +1,9 @@
 """Keyframe selection: when the current frame should become the new reference."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass
-class KeyframeCriteria:
-    """Thresholds; a new keyframe is made when any one is crossed.
-
-    Attributes:
-        max_parallax_px: median image motion of the inlier matches since the keyframe.
-        min_inlier_ratio: inliers over the keyframe's usable keypoints (the overlap left).
-        min_inliers: fewer inliers than this -> renew while tracking still works.
-        max_distance_ratio: translation since the keyframe over the median scene depth.
-        max_frames: at most this many frames between keyframes.
-    """
-
-    max_parallax_px: float = 80.0
-    min_inlier_ratio: float = 0.1
-    min_inliers: int = 35
-    max_distance_ratio: float = 0.25
-    max_frames: int = 20
+from .schema import KeyframeCriteria
 
 
 def median_parallax(kp_ref: np.ndarray, kp_cur: np.ndarray) -> float:

@@ -11,28 +11,14 @@ depth of the first window keyframe that sees them, so they always agree with the
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import NamedTuple, Optional, Sequence, Union
 
 import gtsam
 import numpy as np
 
 from .geometry_est import backproject, inv_pose, project, transform
+from .schema import LocalBAConfig
 from .types import Keyframe
-
-
-@dataclass
-class LocalBAConfig:
-    """Sliding-window bundle adjustment (configs/slam/default.yaml, section ``local_ba``)."""
-
-    enabled: bool = True
-    window: int = 8              # keyframes adjusted together, newest included ...
-    fixed: int = 4               # ... of which the oldest this many are held (gauge and scale)
-    iterations: int = 10
-    sigma_px: float = 1.0
-    huber_px: float = 2.0        # robust kernel threshold
-    max_error_px: float = 4.0    # an observation off by more after the adjustment leaves its track
-    max_depth: float = 80.0
 
 
 def ensure_landmarks(kf: Keyframe) -> np.ndarray:

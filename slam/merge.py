@@ -105,7 +105,7 @@ def scaled_edge(T_i_j: np.ndarray, sigmas: np.ndarray, s: float) -> tuple[np.nda
 
 @dataclass
 class MergeConfig:
-    """Session merge (configs/slam/default.yaml, ``backend.merge_*``)."""
+    """Session merge (the config's ``backend.merge_*``, slam.schema)."""
 
     min_spread: float = 0.1     # closures' least spread, as a fraction of the live run's, to fit a scale
     robust_param: float = 3.0   # kernel width of the closures in the merged graph (whitened units)

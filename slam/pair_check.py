@@ -153,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None,
                    help="DeFeat checkpoint (default defeat/assets/demo_xdomain.pt, else demo.pt)")
     p.add_argument("--frontend", choices=["defeat", "orb", "sift"], default="defeat")
-    p.add_argument("--config", default=None, help="SLAM config YAML (default configs/slam/default.yaml)")
+    p.add_argument("--config", default=None, help="YAML preset over the defaults of slam.schema (configs/slam/*.yaml; python -m slam.config prints the resolved config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a SLAM config value, e.g. --set frontend.net_size=[512,512] (repeatable)")
     p.add_argument("--threshold", type=float, default=1.0, help="MAGSAC inlier threshold, px at the working size")

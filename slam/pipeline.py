@@ -25,14 +25,14 @@ from defeat.data.sequence import Sequence, scale_intrinsics
 from . import backend as be
 from .classical import FeatureSource
 from .geometry_est import scaled_pose
-from .global_ba import GlobalBAConfig, adjust_all
-from .keyframes import KeyframeCriteria
-from .local_ba import LocalBAConfig
-from .rotation_factors import RotationFactorConfig, rotation_factors
+from .global_ba import adjust_all
 from .prefetch import prefetched
+from .rotation_factors import rotation_factors
 from .run_graph import RunGraph
-from .track_linking import TrackLinkingConfig, link_tracks
-from .tracker import Tracker, TrackerConfig
+from .schema import (GlobalBAConfig, KeyframeCriteria, LocalBAConfig, RotationFactorConfig, TrackerConfig,
+                     TrackLinkingConfig)
+from .track_linking import link_tracks
+from .tracker import Tracker
 from .types import Keyframe, TrackResult
 
 log = logging.getLogger(__name__)
@@ -96,10 +96,12 @@ def working_size(seq: Sequence, cfg: dict, predictor=None) -> tuple[int, int]:
     return int(round(H * mw / W)), mw
 
 
-def tracker_config(cfg: dict) -> TrackerConfig:
-    t = dict(cfg["tracker"])
-    return TrackerConfig(**t, seed=int(cfg["seed"]), keyframe=KeyframeCriteria(**cfg["keyframe"]),
-                         local_ba=LocalBAConfig(**cfg["local_ba"]))
+def make_tracker(cfg: dict, K: np.ndarray, hw: tuple[int, int], session: str = "",
+                 T_world_first: Optional[np.ndarray] = None) -> Tracker:
+    """The tracker of a resolved config: its ``tracker``, ``keyframe`` and ``local_ba`` sections and seed."""
+    return Tracker(K, hw, TrackerConfig(**cfg["tracker"]), session=session, T_world_first=T_world_first,
+                   keyframe=KeyframeCriteria(**cfg["keyframe"]), local_ba=LocalBAConfig(**cfg["local_ba"]),
+                   seed=int(cfg["seed"]))
 
 
 def _load_chunk(seq: Sequence, idx: list[int], hw: tuple[int, int]) -> list[tuple[int, Optional[np.ndarray], str]]:
@@ -170,7 +172,7 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
 
     Args:
         seq: the sequence (full-resolution K; frames are resized to the working size here).
-        cfg: the SLAM config (configs/slam/default.yaml).
+        cfg: the resolved SLAM config (slam.config.load_config).
         source: the front end.
         predictor: the networks, if any (decides the working size).
         reference: (keyframes, poses) of a saved run, ids already offset; its keyframes are fixed
@@ -246,7 +248,7 @@ def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_thr
                     T_reloc = bk.relocalise(probe)
                     if T_reloc is not None:
                         T0, relocalised = T_reloc, True
-                tracker = Tracker(K, hw, tracker_config(cfg), session=session, T_world_first=T0)
+                tracker = make_tracker(cfg, K, hw, session, T0)
             if img is None:
                 log.warning(warn)
                 skipped.append(warn)

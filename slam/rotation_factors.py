@@ -19,7 +19,6 @@ about a metre): only the rotation is measured.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import gtsam
@@ -27,21 +26,10 @@ import numpy as np
 
 from .geometry_est import inv_pose, pose_essential
 from .matching import match
+from .schema import RotationFactorConfig
 from .types import Keyframe
 
 FREE_TRANSLATION_SIGMA = 1e3  # m: the factor's translation part carries no information
-
-
-@dataclass
-class RotationFactorConfig:
-    """configs/slam/default.yaml, section ``rotation_factors``."""
-
-    enabled: bool = False
-    from_pass: int = 2          # with global_ba.focal_passes: first pass (1-based) that gets the factors
-    sigma_deg: float = 0.02     # rotation noise per axis
-    ratio: float = 0.8          # Lowe ratio of the matches
-    ransac_px: float = 0.5      # essential-matrix RANSAC threshold
-    min_inliers: int = 30       # pairs with fewer are left without a factor
 
 
 def two_view_rotation(a: Keyframe, b: Keyframe, K: np.ndarray, cfg: RotationFactorConfig,

@@ -1,7 +1,7 @@
 """Run the SLAM system on a sequence and write trajectories, metrics, plot, saved session and map.
 
     python -m slam.run --sequence NAME [--data-root DIR] [--checkpoint C] [--frontend defeat|orb|sift]
-                       [--reference RUN_DIR] [--map] [--out DIR] [--config configs/slam/default.yaml]
+                       [--reference RUN_DIR] [--map] [--out DIR] [--config configs/slam/PRESET.yaml]
                        [--set key=value ...] [--max-frames N]
 
 Outputs in --out (default runs/slam/<sequence>): trajectory.kitti.txt, trajectory.tum.txt (every
@@ -33,10 +33,10 @@ from typing import Optional
 
 import numpy as np
 
+from common.cli import UsageError, check_writable_dir, guarded, positive_int, publish_files, staged_dir
 from defeat import __version__
-from defeat.cli import UsageError, check_writable_dir, guarded, positive_int, publish_files, staged_dir
 
-from .config import FRONTEND_KINDS
+from .schema import FRONTEND_KINDS
 
 log = logging.getLogger("slam.run")
 GENERATOR = "slam.run"
@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", default=None, help="output folder of an earlier run to localise against")
     p.add_argument("--map", action="store_true", help="fuse keyframe depth into map.ply (needs learned depth)")
     p.add_argument("--out", default=None, help="output folder (default runs/slam/<sequence>)")
-    p.add_argument("--config", default=None, help="SLAM config YAML (default configs/slam/default.yaml)")
+    p.add_argument("--config", default=None, help="YAML preset over the defaults of slam.schema (configs/slam/*.yaml; python -m slam.config prints the resolved config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set tracker.ratio=0.8 (repeatable)")
     p.add_argument("--max-frames", type=positive_int, default=None, help="process only the first N frames (>= 1)")

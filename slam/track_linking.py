@@ -14,7 +14,6 @@ keyframe has a wrong match in it somewhere; it is not joined, its keypoints keep
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -24,21 +23,8 @@ from scipy.sparse.csgraph import connected_components
 from .geometry_est import backproject, inv_pose, project, sampson_distance, transform
 from .local_ba import ensure_landmarks
 from .matching import match
+from .schema import TrackLinkingConfig
 from .types import Keyframe
-
-
-@dataclass
-class TrackLinkingConfig:
-    """configs/slam/default.yaml, section ``track_linking``."""
-
-    enabled: bool = False
-    min_gap: int = 2             # keyframe pairs this many apart ...
-    max_gap: int = 12            # ... up to this many are matched
-    radius: float = 15.0         # px around the position the poses and depth predict
-    ratio: float = 0.9           # Lowe ratio
-    max_epipolar_px: float = 1.5  # Sampson distance under the current poses
-    max_reproj_px: float = 4.0   # distance to the predicted position
-    min_overlap: int = 30        # pairs where fewer keypoints are predicted in view are skipped
 
 
 def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], cfg: TrackLinkingConfig) -> np.ndarray:

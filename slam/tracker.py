@@ -19,51 +19,20 @@ adjusted relative poses.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 from typing import Optional, Union
 
 import numpy as np
 
-from .geometry_est import (RANSAC_MAX_TRIALS, backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential,
+from .geometry_est import (backproject, inv_pose, nearest_rotation, parallax_deg, pose_essential,
                            pose_pnp, project, reprojection_errors, rotation_angle_deg, scaled_pose, transform,
                            triangulate)
-from .keyframes import KeyframeCriteria, median_parallax, need_keyframe
-from .local_ba import LocalBAConfig, associate, refine_window
+from .keyframes import median_parallax, need_keyframe
+from .local_ba import associate, refine_window
 from .matching import match
+from .schema import KeyframeCriteria, LocalBAConfig, TrackerConfig
 from .types import FrameFeatures, Keyframe, TrackResult
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class TrackerConfig:
-    """Tracker thresholds (see configs/slam/default.yaml, section ``tracker``)."""
-
-    ratio: float = 0.9
-    mutual: bool = True
-    guided: bool = True
-    radius: float = 40.0
-    pnp_max_error: float = 2.0
-    essential_max_error: float = 1.0
-    min_inliers: int = 25
-    min_keypoints: int = 30
-    prefer_essential_ratio: float = 1.5
-    max_depth: float = 80.0
-    lost_after: int = 3
-    extra_edges: int = 1
-    init_min_parallax_px: float = 15.0
-    init_min_points: int = 60
-    init_max_frames: int = 30
-    min_triangulation_deg: float = 0.5
-    weak_triangulation_deg: float = 0.5
-    min_depth_points: int = 150
-    rescale_triangulation: bool = False
-    densify_min_deg: float = 2.0
-    max_rotation_change_deg: float = 10.0
-    ransac_max_trials: int = RANSAC_MAX_TRIALS
-    seed: int = 0
-    keyframe: KeyframeCriteria = field(default_factory=KeyframeCriteria)
-    local_ba: LocalBAConfig = field(default_factory=LocalBAConfig)
 
 
 class Tracker:
@@ -76,6 +45,9 @@ class Tracker:
         session: name stored in the keyframes.
         T_world_first: pose given to the first keyframe.
         first_kf_id: id of the first keyframe (ids increase by one).
+        keyframe: when to make a new keyframe (default: the schema's).
+        local_ba: the sliding-window adjustment at each new keyframe (default: the schema's).
+        seed: RANSAC seed.
 
     After each :meth:`track`, ``new_keyframes`` and ``new_edges`` hold what the back end should
     add (the caller empties them). An edge is a dict ``{kind: "odometry"|"prior", i, j, T_i_j,
@@ -83,10 +55,15 @@ class Tracker:
     """
 
     def __init__(self, K: np.ndarray, hw: tuple[int, int], cfg: TrackerConfig, session: str = "",
-                 T_world_first: Optional[np.ndarray] = None, first_kf_id: int = 0) -> None:
+                 T_world_first: Optional[np.ndarray] = None, first_kf_id: int = 0,
+                 keyframe: Optional[KeyframeCriteria] = None, local_ba: Optional[LocalBAConfig] = None,
+                 seed: int = 0) -> None:
         self.K = np.asarray(K, np.float64)
         self.hw = tuple(hw)
         self.cfg = cfg
+        self.keyframe_criteria = keyframe or KeyframeCriteria()
+        self.local_ba_cfg = local_ba or LocalBAConfig()
+        self.seed = int(seed)
         self.session = session
         self.T_world_first = np.eye(4) if T_world_first is None else np.asarray(T_world_first, np.float64)
         self.next_id = int(first_kf_id)
@@ -281,7 +258,7 @@ class Tracker:
 
     def _local_ba(self, kf: Keyframe) -> bool:
         """Sliding-window bundle adjustment ending at the new keyframe; True when it ran."""
-        c = self.cfg.local_ba
+        c = self.local_ba_cfg
         if not c.enabled:
             return False
         seg = sorted((k for k in self.keyframes.values() if k.segment == kf.segment), key=lambda k: k.kf_id)
@@ -331,7 +308,7 @@ class Tracker:
         kp_c = feats.keypoints[m[:, 1]].astype(np.float64)
         z = kd[m[:, 0]].astype(np.float64)
         z = np.where(z < c.max_depth, z, np.nan)
-        pnp = self._plausible(pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, c.seed,
+        pnp = self._plausible(pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, self.seed,
                                        c.max_depth), T_gate, "pnp")
         n_p = int(pnp[1].sum()) if pnp is not None else 0
         # the essential matrix wins only with prefer_essential_ratio times PnP's inliers among the
@@ -367,7 +344,7 @@ class Tracker:
                    ) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """``pose_essential`` with this tracker's camera, threshold, seed and RANSAC budget."""
         c = self.cfg
-        return pose_essential(kp_r, kp_c, self.K, depth_ref, c.essential_max_error, self.hw, min_inliers, c.seed,
+        return pose_essential(kp_r, kp_c, self.K, depth_ref, c.essential_max_error, self.hw, min_inliers, self.seed,
                               max_trials=c.ransac_max_trials)
 
     def _plausible(self, est: Optional[tuple], T_prior: Optional[np.ndarray], what: str) -> Optional[tuple]:
@@ -574,7 +551,7 @@ class Tracker:
                        "matches": np.zeros((0, 2), np.int64), "inliers": np.zeros(0, bool), "method": "essential",
                        "parallax": 0.0}
         usable = int(np.isfinite(ref.feats.kp_depth).sum()) if ref.feats.kp_depth is not None else len(ref.feats)
-        make, reason = need_keyframe(self.cfg.keyframe, est["n_inliers"], usable, est["parallax"],
+        make, reason = need_keyframe(self.keyframe_criteria, est["n_inliers"], usable, est["parallax"],
                                      float(np.linalg.norm(T_cur_ref[:3, 3])), est["depth"],
                                      index - ref.frame_index)
         if force_kf:

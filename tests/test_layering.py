@@ -1,4 +1,7 @@
-"""The package layering of docs/architecture.md: defeat knows nothing of slam; eval imports neither."""
+"""The package layering of docs/architecture.md: common <- eval <- defeat <- slam.
+
+common (CLI helpers, the config loader) imports none of the others; eval (metrics) imports only common,
+so it scores anyone's output; defeat knows nothing of slam."""
 from __future__ import annotations
 
 import ast
@@ -7,7 +10,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-FORBIDDEN = {"defeat": {"slam", "eval"}, "eval": {"defeat", "slam"}, "slam": set()}
+FORBIDDEN = {"common": {"defeat", "slam", "eval"}, "eval": {"defeat", "slam"}, "defeat": {"slam"}, "slam": set()}
 
 
 def _imported_roots(path: Path) -> set[str]:
@@ -33,3 +36,11 @@ def test_package_never_imports_evo():
     for package in FORBIDDEN:
         for f in (REPO / package).rglob("*.py"):
             assert "evo" not in _imported_roots(f), f
+
+
+def test_common_needs_only_the_standard_library_and_yaml():
+    import sys
+
+    allowed = set(sys.stdlib_module_names) | {"yaml", "common"}
+    for f in (REPO / "common").rglob("*.py"):
+        assert _imported_roots(f) <= allowed, (f, _imported_roots(f) - allowed)

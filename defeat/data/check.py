@@ -13,7 +13,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from ..cli import guarded
+from common.cli import guarded
+
 from .errors import DatasetError
 from .registry import list_sequences, open_sequence, resolve_data_root
 from .sequence import Sequence

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..config import LossConfig as LossOptions
+from ..config import ModelConfig
 from ..geometry import bilinear_sample, correspondence_map, disp_to_depth, pixel_grid
 from .contrastive import pixelwise_contrastive
 from .masking import automask, min_reprojection
@@ -46,32 +48,16 @@ from .smoothness import edge_aware_smoothness
 SUPPORT = (-1, 1)
 
 
-@dataclass
-class LossConfig:
-    """Weights and switches of :func:`defeat_objective` (defaults: paper / official code)."""
+@dataclass(frozen=True)
+class LossConfig(LossOptions):
+    """What :func:`defeat_objective` takes: the config's ``loss`` section (:class:`defeat.config.LossConfig`,
+    whose defaults follow the paper and the official code) and a few values from elsewhere."""
 
-    alpha: float = 0.85
-    smooth_weight: float = 1e-3
-    margin: float = 0.5
-    n_negatives: int = 10
-    max_positives: int = 15000
-    mining: str = "global+local"
-    use_features: bool = True
-    photo_weight: float = 1.0
-    feat_warp_weight: float = 1.0
-    contrastive_weight: float = 1.0
-    automask: bool = True
-    min_reprojection: bool = True
-    num_scales: int = 4
-    min_depth: float = 0.1
-    max_depth: float = 100.0
-    local_radius: tuple[float, float] = (3.0, 25.0)
-    global_min_dist: float = 25.0
-    feat_warp_warmup: int = 0
-    known_warp_weight: float = 0.0
-    known_warp_night_prob: float = 0.75
-    known_warp_max_shift: float = 0.25
-    compile: bool = False
+    use_features: bool = ModelConfig.use_features
+    min_depth: float = ModelConfig.min_depth
+    max_depth: float = ModelConfig.max_depth
+    local_radius: tuple[float, float] = (3.0, 25.0)   # local negatives: this far from the true match (px)
+    global_min_dist: float = 25.0                      # global negatives: at least this far
 
 
 def _check_inputs(images, disps, poses, K, feats, cfg) -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from torch import nn
 
+from ..config import ModelConfig
 from .disp_net import DispNet
 from .feat_net import FeatNet
 from .pose_net import PoseNet
@@ -25,17 +26,17 @@ class NetConfig:
     in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model).
     """
 
-    num_layers: int = 18
-    width: int = 64
-    feat_width: int = 32
-    feat_dims: int = 32
-    pose_trans_scale: float = 0.01
-    pose_rot_scale: float = 0.01
-    use_features: bool = True
+    num_layers: int = ModelConfig.num_layers
+    width: int = ModelConfig.width
+    feat_width: int = ModelConfig.feat_width
+    feat_dims: int = ModelConfig.feat_dims
+    pose_trans_scale: float = ModelConfig.pose_trans_scale
+    pose_rot_scale: float = ModelConfig.pose_rot_scale
+    use_features: bool = ModelConfig.use_features
     pretrained: str | Path | None = None
     pose_num_layers: int = 18
     pose_pretrained: str | Path | None = None
-    feat_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
+    feat_blocks: tuple[int, int, int, int] = ModelConfig.feat_blocks
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:

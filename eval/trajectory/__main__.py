@@ -6,7 +6,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..cli import check_out_file, guarded, nonneg_float, positive_float
+from common.cli import check_out_file, guarded, nonneg_float, positive_float
+
 from .align import ALIGN_MODES
 from .decompose import decompose
 from .evaluate import FORMATS, METRIC_KEYS, evaluate_files

@@ -1,6 +1,6 @@
 import pytest
 
-from defeat.config import DEFAULTS, ConfigError, apply_overrides, load_config, validate
+from defeat.config import DEFAULTS, ConfigError, load_config, validate
 
 
 def test_defaults_validate_and_fill():
@@ -16,7 +16,7 @@ def test_unknown_key_is_named():
 
 
 def test_wrong_type_is_named():
-    with pytest.raises(ConfigError, match=r"'train\.batch_size' must be int"):
+    with pytest.raises(ConfigError, match=r"'train\.batch_size' must be an integer"):
         validate({"train": {"batch_size": "four"}})
     with pytest.raises(ConfigError, match=r"'model\.use_features' must be true/false"):
         validate({"model": {"use_features": 1}})
@@ -40,9 +40,22 @@ def test_overrides_parse_yaml_values(tmp_path):
 
 def test_override_needs_equals():
     with pytest.raises(ConfigError, match="key.sub=value"):
-        apply_overrides({}, ["train.lr"])
+        load_config(None, ["train.lr"])
 
 
 def test_missing_file():
     with pytest.raises(ConfigError, match="not found"):
         load_config("/nonexistent/config.yaml")
+
+
+def test_values_are_checked_against_the_schema_types():
+    """Lists hold what their fields say; choices are the schema's options; numbers written as text pass."""
+    with pytest.raises(ConfigError, match=r"'data\.sequences\[1\]' must be text"):
+        validate({"data": {"sequences": ["a", 3]}})
+    with pytest.raises(ConfigError, match=r"'model\.feat_blocks' must be a list of 4"):
+        validate({"model": {"feat_blocks": [1, 2, 3]}})
+    with pytest.raises(ConfigError, match=r"'loss\.mining' must be one of"):
+        validate({"loss": {"mining": "both"}})
+    with pytest.raises(ConfigError, match=r"'cross_domain\.runs\[0\]' must be a list of 2"):
+        validate({"cross_domain": {"runs": [["a", "b", "c"]]}})
+    assert validate({"train": {"lr": "3e-4"}})["train"]["lr"] == pytest.approx(3e-4)

@@ -134,3 +134,14 @@ def test_rank_correlation_agrees_with_scipy():
     assert depth_scores(np.full_like(rows, 0.1), rows)[0] == 0.0
     ties = np.array([1.0, 2.0, 2.0, 3.0, 3.0, 3.0])
     assert rank_correlation(ties, ties[::-1]) == pytest.approx(spearmanr(ties, ties[::-1]).correlation, abs=1e-12)
+
+
+def test_depth_scores_clip_like_the_bench():
+    """abs_rel clips the median-scaled prediction to the evaluated range, as eval.depth does (float64 by hand)."""
+    from defeat.diagnose import depth_scores
+
+    gt = np.array([[5.0, 10.0, 20.0], [40.0, 60.0, 0.0]])   # 0: no depth (sky), left out
+    pred = np.array([[0.5, 1.0, 2.0], [4.0, 600.0, np.inf]])  # one far outlier, one non-finite sky pixel
+    p = pred.ravel()[:5] * np.median(gt.ravel()[:5]) / np.median(pred.ravel()[:5])
+    want = np.mean(np.abs(np.minimum(p, 80.0) - gt.ravel()[:5]) / gt.ravel()[:5])
+    assert depth_scores(pred, gt)[1] == pytest.approx(want, rel=1e-12)

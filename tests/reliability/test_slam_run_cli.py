@@ -162,17 +162,16 @@ def test_blank_frames_with_a_classical_front_end(tmp_path, capsys):
 
 
 def test_every_numeric_config_key_has_a_range():
-    """A new key in configs/slam/default.yaml gets its allowed values in slam.config.BOUNDS."""
-    import yaml
-
-    from slam.config import BOUNDS, DEFAULT_CONFIG
+    """A new numeric key of slam.schema gets its allowed values in slam.config.BOUNDS (choices are Literal types)."""
+    from common.config import defaults
+    from slam.config import BOUNDS, SlamConfig
 
     def leaves(d: dict, prefix: str = ""):
         for k, v in d.items():
             yield from leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else [(prefix + k, v)]
 
-    numeric = [k for k, v in leaves(yaml.safe_load(DEFAULT_CONFIG.read_text()))
-               if isinstance(v, (int, float, list, str)) and not isinstance(v, bool)]
+    numeric = [k for k, v in leaves(defaults(SlamConfig))
+               if (v is None or isinstance(v, (int, float, list))) and not isinstance(v, bool)]
     assert [k for k in numeric if k not in BOUNDS] == []
 
 

@@ -1,9 +1,9 @@
-"""The Python defaults of the SLAM config objects equal configs/slam/default.yaml.
+"""Function defaults that mirror a SLAM config key equal the schema's (slam.schema.SlamConfig).
 
-The YAML is what ``python -m slam.run`` runs; objects built from their defaults (as most tests
-build them) must run the same system. Each dataclass or function below is filled from one section
-of the YAML; every key that section sets must equal the Python default of the field or argument it
-fills. Python defaults for things the YAML does not set are not checked.
+The schema holds every default ``python -m slam.run`` runs with; the section dataclasses are the schema
+itself, but a few stages take their options as function arguments, and objects built from those
+defaults (as most tests build them) must run the same system. Python defaults for things the config
+does not set are not checked.
 """
 from __future__ import annotations
 
@@ -12,27 +12,21 @@ import inspect
 
 import numpy as np
 import pytest
-import yaml
 
+from common.config import defaults as schema_defaults
 from slam import keypoints, mapping
 from slam.backend import PoseGraph
 from slam.classical import ClassicalSource
-from slam.config import DEFAULT_CONFIG
-from slam.global_ba import GlobalBAConfig
-from slam.keyframes import KeyframeCriteria
-from slam.local_ba import LocalBAConfig
+from slam.config import load_config
 from slam.merge import MergeConfig
-from slam.pipeline import tracker_config
+from slam.pipeline import make_tracker
 from slam.place import PlaceDatabase, verify_candidate
-from slam.rotation_factors import RotationFactorConfig
-from slam.track_linking import TrackLinkingConfig
-from slam.tracker import TrackerConfig
+from slam.schema import KeyframeCriteria, LocalBAConfig, SlamConfig, TrackerConfig
 
 
 @pytest.fixture(scope="module")
 def cfg() -> dict:
-    with open(DEFAULT_CONFIG) as f:
-        return yaml.safe_load(f)
+    return schema_defaults(SlamConfig)
 
 
 def _field_defaults(cls) -> dict:
@@ -54,63 +48,35 @@ def _norm(v):
     return list(v) if isinstance(v, (list, tuple)) else v
 
 
-def _assert_same(section: str, yaml_values: dict, defaults: dict, rename: dict | None = None) -> None:
+def _assert_same(section: str, schema_values: dict, defaults: dict, rename: dict | None = None) -> None:
     rename = rename or {}
     diffs, missing = [], []
-    for key, value in yaml_values.items():
+    for key, value in schema_values.items():
         name = rename.get(key, key)
         if name not in defaults:
             missing.append(f"{section}.{key} -> {name}")
             continue
         d = defaults[name]
         if _norm(d) != _norm(value) or type(d) is bool and type(value) is not bool:
-            diffs.append(f"{section}.{key}: YAML {value!r}, Python default {d!r}")
-    assert not missing, f"YAML keys without a Python default: {missing}"
-    assert not diffs, "Python defaults differ from configs/slam/default.yaml:\n" + "\n".join(diffs)
+            diffs.append(f"{section}.{key}: schema {value!r}, Python default {d!r}")
+    assert not missing, f"Config keys without a Python default: {missing}"
+    assert not diffs, "Python defaults differ from the schema:\n" + "\n".join(diffs)
 
 
-# (section path in the YAML, dataclass) where the section fills the dataclass one to one.
-DATACLASSES = [
-    (("tracker",), TrackerConfig),
-    (("keyframe",), KeyframeCriteria),
-    (("local_ba",), LocalBAConfig),
-    (("global_ba",), GlobalBAConfig),
-    (("track_linking",), TrackLinkingConfig),
-    (("rotation_factors",), RotationFactorConfig),
-]
+def test_loader_defaults_are_the_schema(cfg):
+    assert load_config() == cfg
 
 
-def _section(cfg: dict, path: tuple[str, ...]) -> dict:
-    for p in path:
-        cfg = cfg[p]
-    return cfg
+def test_tracker_from_the_config_equals_defaults(cfg):
+    """The tracker the CLI builds from the defaults is the one ``Tracker(K, hw, TrackerConfig())`` gives."""
+    tr = make_tracker(load_config(), np.eye(3), (96, 320))
+    assert (tr.cfg, tr.keyframe_criteria, tr.local_ba_cfg, tr.seed) == (TrackerConfig(), KeyframeCriteria(),
+                                                                        LocalBAConfig(), cfg["seed"])
+    tr = make_tracker(load_config(None, ["tracker.ransac_max_trials=500", "seed=3"]), np.eye(3), (96, 320))
+    assert tr.cfg.ransac_max_trials == 500 and tr.seed == 3
 
 
-@pytest.mark.parametrize("path,cls", DATACLASSES, ids=[c.__name__ for _, c in DATACLASSES])
-def test_dataclass_defaults_match_yaml(cfg, path, cls):
-    sec = _section(cfg, path)
-    assert sec, f"section {'.'.join(path)} is empty"
-    _assert_same(".".join(path), sec, _field_defaults(cls))
-    # and nothing the YAML sets is left out of the dataclass (the pipeline does cls(**section))
-    cls(**sec)
-
-
-def test_tracker_seed_default_matches_yaml(cfg):
-    assert TrackerConfig().seed == cfg["seed"]
-
-
-def test_tracker_config_from_yaml_equals_defaults(cfg):
-    """The tracker the CLI builds from the default YAML is the one ``TrackerConfig()`` gives."""
-    assert tracker_config(cfg) == TrackerConfig()
-
-
-@pytest.mark.parametrize("path,cls", DATACLASSES, ids=[c.__name__ for _, c in DATACLASSES])
-def test_backend_configs_from_yaml_equal_defaults(cfg, path, cls):
-    """slam.pipeline builds these as ``cls(**cfg[section])`` (the tracker inside :func:`tracker_config`)."""
-    assert cls(**_section(cfg, path)) == cls()
-
-
-def test_merge_config_defaults_match_yaml(cfg):
+def test_merge_config_defaults_match_schema(cfg):
     """slam.run_graph.RunGraph.merge: MergeConfig(backend.merge_min_spread, merge_robust_param, merge_live_sigma_scale)."""
     b = cfg["backend"]
     sec = {k: b[k] for k in ("merge_min_spread", "merge_robust_param", "merge_live_sigma_scale")}
@@ -119,33 +85,33 @@ def test_merge_config_defaults_match_yaml(cfg):
     assert MergeConfig(*(float(v) for v in sec.values())) == MergeConfig()
 
 
-def test_pose_graph_defaults_match_yaml(cfg):
+def test_pose_graph_defaults_match_schema(cfg):
     """slam.run_graph.RunGraph: PoseGraph(robust=backend.robust, robust_param=backend.robust_param)."""
     b = cfg["backend"]
     _assert_same("backend", {k: b[k] for k in ("robust", "robust_param")}, _arg_defaults(PoseGraph.__init__))
     assert PoseGraph().robust_param == PoseGraph(robust=b["robust"], robust_param=b["robust_param"]).robust_param
 
 
-def test_verify_candidate_defaults_match_yaml(cfg):
+def test_verify_candidate_defaults_match_schema(cfg):
     """slam.run_graph.RunGraph._verify: retrieved (not guided) candidates, and the run's seed."""
     p = cfg["place"]
     sec = {k: p[k] for k in ("ratio", "max_error_px", "min_inliers", "min_inlier_ratio")}
     _assert_same("place", {**sec, "seed": cfg["seed"]}, _arg_defaults(verify_candidate))
 
 
-def test_place_query_defaults_match_yaml(cfg):
+def test_place_query_defaults_match_schema(cfg):
     """slam.run_graph.RunGraph._closures: PlaceDatabase.query(exclude_recent, top_k, min_score)."""
     p = cfg["place"]
     _assert_same("place", {k: p[k] for k in ("exclude_recent", "top_k", "min_score")},
                  _arg_defaults(PlaceDatabase.query))
 
 
-def test_mapping_defaults_match_yaml(cfg):
+def test_mapping_defaults_match_schema(cfg):
     """slam.run: mapping.fuse_keyframes(..., mapping.voxel, mapping.trunc, mapping.max_depth)."""
     _assert_same("mapping", cfg["mapping"], _arg_defaults(mapping.fuse_keyframes))
 
 
-def test_keypoint_defaults_match_yaml(cfg):
+def test_keypoint_defaults_match_schema(cfg):
     """slam.frontend.DeFeatSource: keypoints.detect(image, dense, method, **frontend.keypoints)."""
     kp = dict(cfg["frontend"]["keypoints"])
     assert kp.pop("method") == "corners"
@@ -158,6 +124,6 @@ def test_keypoint_defaults_match_yaml(cfg):
                                   keypoints.grid_points(img.shape[:2], kp["grid_step"], kp["border"]))
 
 
-def test_classical_defaults_match_yaml(cfg):
+def test_classical_defaults_match_schema(cfg):
     """slam.frontend.build_source: ClassicalSource(kind, n_features, clahe, predictor, cells, fast_threshold)."""
     _assert_same("frontend.classical", cfg["frontend"]["classical"], _arg_defaults(ClassicalSource.__init__))

@@ -70,19 +70,21 @@ def test_checkpoint_of_another_config_is_rejected(tmp_path, capsys):
 
 def test_config_values_are_type_checked():
     """A mistyped override names its key instead of failing deep inside the tracker."""
-    with pytest.raises(ValueError, match=r"tracker.radius.*float.*1.0e9"):
-        load_config(None, ["tracker.radius=1e9"])  # YAML: a string
-    with pytest.raises(ValueError, match=r"keyframe.max_frames.*int"):
+    # YAML 1.1 reads 1e9 as text; a number key takes it as the number meant (as defeat's configs do)
+    assert load_config(None, ["tracker.radius=1e9"])["tracker"]["radius"] == 1e9
+    with pytest.raises(ValueError, match=r"tracker.radius.*must be a number.*'wide'"):
+        load_config(None, ["tracker.radius=wide"])
+    with pytest.raises(ValueError, match=r"keyframe.max_frames.*must be an integer"):
         load_config(None, ["keyframe.max_frames=2.5"])
-    with pytest.raises(ValueError, match=r"local_ba.enabled.*bool"):
+    with pytest.raises(ValueError, match=r"local_ba.enabled.*true/false"):
         load_config(None, ["local_ba.enabled=1"])
+    with pytest.raises(ValueError, match=r"frontend.kind.*one of 'defeat'"):
+        load_config(None, ["frontend.kind=surf"])
     cfg = load_config(None, ["tracker.radius=30", "mapping.trunc=0.3", "global_ba.enabled=false"])
     assert cfg["tracker"]["radius"] == 30.0 and isinstance(cfg["tracker"]["radius"], float)
     assert cfg["mapping"]["trunc"] == 0.3 and cfg["global_ba"]["enabled"] is False
     from slam.geometry_est import RANSAC_MAX_TRIALS
-    from slam.pipeline import tracker_config
-    assert tracker_config(load_config()).ransac_max_trials == RANSAC_MAX_TRIALS
-    assert tracker_config(load_config(None, ["tracker.ransac_max_trials=500"])).ransac_max_trials == 500
+    assert load_config()["tracker"]["ransac_max_trials"] == RANSAC_MAX_TRIALS
 
 
 def test_extract_at_twice_the_network_size(predictor):

@@ -1,4 +1,5 @@
 """Tracker on real KITTI 07 frames (ORB, reduced size): tracks, and survives a blank segment."""
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -251,7 +252,7 @@ def test_new_keyframe_depth_keeps_well_conditioned_triangulations():
     assert np.median(np.abs(z[np.isfinite(z)] / z_cur[np.isfinite(z), 2] - 1)) < 0.03  # 0.2 px noise at 400 px focal
 
     n_strong = int(np.isfinite(z).sum())
-    tr.cfg.min_depth_points = n_strong + 40
+    tr.cfg = dataclasses.replace(tr.cfg, min_depth_points=n_strong + 40)
     z2 = tr._conditioned_depth(T_true, kp_r, kp_c, none_known)
     assert int(np.isfinite(z2).sum()) == n_strong + 40
     added = np.isfinite(z2) & ~np.isfinite(z)

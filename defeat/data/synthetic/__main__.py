@@ -5,7 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from ...cli import finite_float, guarded, nonneg_int, positive_int, size_hw
+from common.cli import finite_float, guarded, nonneg_int, positive_int, size_hw
+
 from .storage import CONDITIONS, check_out, timed_generate
 
 

@@ -19,7 +19,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ...cli import check_writable_dir, foreign_entries, refuse_foreign, replace_dir, staged_dir
+from common.cli import check_writable_dir, foreign_entries, refuse_foreign, replace_dir, staged_dir
+
 from ..errors import DatasetError
 from ..sequence import Sequence
 from .render import develop, lighting_for, make_scene, render_frame

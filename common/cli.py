@@ -7,8 +7,8 @@ are written into a temporary sibling and renamed into place: an interrupted or f
 the previous state, and no tool removes or overwrites anything it did not create. A user-facing
 error is one ``error: ...`` line and exit 2, never a traceback (``DEFEAT_DEBUG=1`` shows it).
 
-``slam/`` uses this module too; ``eval/`` imports nothing from ``defeat`` and keeps a small twin
-(``eval/cli.py``).
+``defeat``, ``slam`` and ``eval`` all use this module; it imports nothing of theirs (the standard
+library only), so ``eval`` can stay apart from the packages whose outputs it scores.
 """
 from __future__ import annotations
 
@@ -61,6 +61,14 @@ def nonneg_int(text: str) -> int:
 def finite_float(text: str) -> float:
     """Any finite number (offsets)."""
     return float(_parse(text, float, "number"))
+
+
+def nonneg_float(text: str) -> float:
+    """A finite number >= 0 (tolerances, offsets that cannot be negative)."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
 
 
 def positive_float(text: str) -> float:
