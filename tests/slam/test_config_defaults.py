@@ -127,3 +127,15 @@ def test_keypoint_defaults_match_schema(cfg):
 def test_classical_defaults_match_schema(cfg):
     """slam.frontend.build_source: ClassicalSource(kind, n_features, clahe, predictor, cells, fast_threshold)."""
     _assert_same("frontend.classical", cfg["frontend"]["classical"], _arg_defaults(ClassicalSource.__init__))
+
+
+def test_config_cli_prints_the_resolved_yaml(capsys):
+    import yaml
+
+    from slam.config import main
+
+    assert main(["--config", "configs/slam/kitti_sift.yaml", "--set", "seed=2"]) == 0
+    out = yaml.safe_load(capsys.readouterr().out)
+    assert out == load_config("configs/slam/kitti_sift.yaml", ["seed=2"]) and out["seed"] == 2
+    assert main(["--set", "tracker.radious=3"]) == 2
+    assert "unknown config key 'tracker.radious'" in capsys.readouterr().err
