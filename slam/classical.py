@@ -2,7 +2,7 @@
 
 With a :class:`~defeat.predict.DeFeatPredictor` they use its learned depth (scale: the
 network's); without one the tracker runs monocular VO whose scale is fixed by the first
-baseline (unit length) and carried by triangulated points (see slam.tracker).
+baseline (unit length) and carried by triangulated points (see slam.tracking).
 """
 from __future__ import annotations
 

@@ -14,7 +14,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from common.cli import positive_int
 
 from . import run

@@ -3,7 +3,7 @@
 With a reference run, cross-session closures are verified while the run goes (retrieved by
 appearance, then also along the reference's sequence from the last match) but only used at the
 end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge). A merged run
-keeps that result; only runs that were not merged get the final bundle adjustment (see _global_adjust).
+keeps that result; only runs that were not merged get the final bundle adjustment (slam.final_solve).
 
 The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run)
 so tests and benchmarks can call :func:`run_sequence` directly.
@@ -22,17 +22,12 @@ import torch
 from defeat.data.errors import DatasetError
 from defeat.data.sequence import Sequence, scale_intrinsics
 
-from . import backend as be
 from .classical import FeatureSource
-from .geometry_est import scaled_pose
-from .global_ba import adjust_all
+from .final_solve import solve_run
 from .prefetch import prefetched
-from .rotation_factors import rotation_factors
 from .run_graph import RunGraph
-from .schema import (GlobalBAConfig, KeyframeCriteria, LocalBAConfig, RotationFactorConfig, TrackerConfig,
-                     TrackLinkingConfig)
-from .track_linking import link_tracks
-from .tracker import Tracker
+from .schema import KeyframeCriteria, LocalBAConfig, TrackerConfig
+from .tracking import Tracker
 from .types import Keyframe, TrackResult
 
 log = logging.getLogger(__name__)
@@ -199,176 +194,109 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     # second intra-op thread only adds synchronisation (matching many times slower on a busy machine)
     net_threads = torch.get_num_threads()
     with _threads(1):
-        return _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads, progress, t0)
+        return _FrameLoop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads).run(progress, t0)
 
 
-def _run_loop(seq, cfg, source, bk, reference, n, hw, K, session, chunk, net_threads, progress, t0) -> RunResult:
+class _FrameLoop:
     """The frame loop and final solve of :func:`run_sequence` (torch at one thread outside the networks)."""
-    from tqdm import tqdm
 
-    tracker: Optional[Tracker] = None
-    skipped: list[str] = []
-    relocalised = False
-    frame_seconds: list[float] = []
-    bar = tqdm(total=n, desc=f"slam {seq.name} [{source.name}]", unit="frame", disable=not progress, dynamic_ncols=True)
-    ahead = int(cfg["frontend"]["prefetch"])
+    def __init__(self, seq: Sequence, cfg: dict, source: FeatureSource, bk: RunGraph, reference, n: int,
+                 hw: tuple[int, int], K: np.ndarray, session: str, chunk: int, net_threads: int) -> None:
+        self.seq, self.cfg, self.source, self.bk, self.reference = seq, cfg, source, bk, reference
+        self.n, self.hw, self.K, self.session, self.chunk, self.net_threads = n, hw, K, session, chunk, net_threads
+        self.ahead = int(cfg["frontend"]["prefetch"])
+        self.tracker: Optional[Tracker] = None
+        self.skipped: list[str] = []
+        self.relocalised = False
+        self.frame_seconds: list[float] = []
 
-    def prepare(start: int):
+    def prepare(self, start: int):
         """Decode, resize and extract one chunk (in the prefetch worker when ``frontend.prefetch`` > 0)."""
-        loaded = _load_chunk(seq, list(range(start, min(n, start + chunk))), hw)
+        loaded = _load_chunk(self.seq, list(range(start, min(self.n, start + self.chunk))), self.hw)
         good = [(i, img) for i, img, _ in loaded if img is not None]
         # Prefetching, tracking keeps one core and the network the rest (torch's intra-op thread count is
         # per thread once set); serially, the network gets every core.
-        with _threads(max(1, net_threads - 1) if ahead else net_threads):
-            feats = dict(zip([i for i, _ in good], source.extract([img for _, img in good]))) if good else {}
+        with _threads(max(1, self.net_threads - 1) if self.ahead else self.net_threads):
+            feats = dict(zip([i for i, _ in good], self.source.extract([img for _, img in good]))) if good else {}
         return loaded, good, feats
 
-    t_waited = time.perf_counter()
-    for loaded, good, feats in prefetched(prepare, range(0, n, chunk), ahead):
-        t_chunk = time.perf_counter()
-        waited = t_chunk - t_waited  # serial: the whole extraction; prefetched: only what tracking did not hide
-        priors = {}
-        mode = cfg["frontend"]["posenet_prior"]
-        if source.has_prior and mode == "always" and tracker is not None and tracker.ref is not None and good:
-            with _threads(1 if ahead else net_threads):  # never re-thread torch while the worker runs a network
-                P = source.prior(tracker.ref.image, [img for _, img in good])
-            priors = {i: (tracker.ref.kf_id, P[k]) for k, (i, _) in enumerate(good)}
-        elif source.has_prior and mode == "on_failure":
-            priors = {i: _lazy_prior(source, lambda: tracker, img) for i, img in good}
-        # per-frame share of the caller's wall time outside tracking (waiting for the chunk, priors), so that
-        # the frame times add up to the run's time in both modes
-        shared = (waited + time.perf_counter() - t_chunk) / max(len(loaded), 1)
-        for i, img, warn in loaded:
-            t_frame = time.perf_counter()
-            if tracker is None:
-                T0 = np.eye(4)
-                if img is not None and reference is not None:
-                    probe = Keyframe(-1, i, session, np.eye(4), feats[i], _u8(img), K)
-                    source.describe_places([probe])
-                    T_reloc = bk.relocalise(probe)
-                    if T_reloc is not None:
-                        T0, relocalised = T_reloc, True
-                tracker = make_tracker(cfg, K, hw, session, T0)
-            if img is None:
-                log.warning(warn)
-                skipped.append(warn)
-                tracker.skip(i, warn)
-            else:
-                tracker.track(i, _u8(img), feats[i], float(seq.timestamps[i]), prior=priors.get(i))
-            _drain(tracker, bk, source, soft_anchor=reference is not None)
-            frame_seconds.append(shared + time.perf_counter() - t_frame)
-            bar.update(1)
-        el = time.perf_counter() - t0
-        bar.set_postfix(fps=f"{bar.n / max(el, 1e-9):.1f}", kf=len(tracker.keyframes) if tracker else 0,
-                        lost=tracker.n_failures if tracker else 0)
+    def priors(self, good: list) -> dict:
+        """PoseNet priors of a chunk's frames: computed now (``always``) or on demand (``on_failure``)."""
+        src, tr, mode = self.source, self.tracker, self.cfg["frontend"]["posenet_prior"]
+        if src.has_prior and mode == "always" and tr is not None and tr.ref is not None and good:
+            with _threads(1 if self.ahead else self.net_threads):  # never re-thread torch while the worker runs a network
+                P = src.prior(tr.ref.image, [img for _, img in good])
+            return {i: (tr.ref.kf_id, P[k]) for k, (i, _) in enumerate(good)}
+        if src.has_prior and mode == "on_failure":
+            return {i: _lazy_prior(src, lambda: self.tracker, img) for i, img in good}
+        return {}
+
+    def start_tracker(self, i: int, img: Optional[np.ndarray], feats: dict) -> Tracker:
+        """The session's tracker, at the pose relocalised in the reference when there is one."""
+        T0 = np.eye(4)
+        if img is not None and self.reference is not None:
+            probe = Keyframe(-1, i, self.session, np.eye(4), feats[i], _u8(img), self.K)
+            self.source.describe_places([probe])
+            T_reloc = self.bk.relocalise(probe)
+            if T_reloc is not None:
+                T0, self.relocalised = T_reloc, True
+        return make_tracker(self.cfg, self.K, self.hw, self.session, T0)
+
+    def frame(self, i: int, img: Optional[np.ndarray], warn: str, feats: dict, priors: dict) -> None:
+        if self.tracker is None:
+            self.tracker = self.start_tracker(i, img, feats)
+        if img is None:
+            log.warning(warn)
+            self.skipped.append(warn)
+            self.tracker.skip(i, warn)
+        else:
+            self.tracker.track(i, _u8(img), feats[i], float(self.seq.timestamps[i]), prior=priors.get(i))
+        _drain(self.tracker, self.bk, self.source, soft_anchor=self.reference is not None)
+
+    def run(self, progress: bool, t0: float) -> RunResult:
+        from tqdm import tqdm
+
+        bar = tqdm(total=self.n, desc=f"slam {self.seq.name} [{self.source.name}]", unit="frame",
+                   disable=not progress, dynamic_ncols=True)
         t_waited = time.perf_counter()
-    bar.close()
-    if tracker is None or not tracker.keyframes:
-        raise ValueError(f"sequence {seq.name}: no frame of the first {n} had enough keypoints "
-                         f"(>= {cfg['tracker']['min_keypoints']}) to start tracking (blank or unreadable frames?)")
-    before = {k: kf.T_world_cam.copy() for k, kf in tracker.keyframes.items()}
-    frontend_poses = np.stack([r.T_world_cam for r in tracker.results])
-    try:
-        after = bk.graph.optimize()
-    except RuntimeError as e:
-        log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
-        after = before
-    after, merge_scale = _merge_reference(tracker, bk, cfg, after)
-    s = 1.0 if merge_scale is None else merge_scale
-    frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
-    graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
-    live_after, final_stats = _global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
-    if cfg["backend"]["rescale_non_keyframes"]:  # the segment factors already hold the merge's scale
-        tracked = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
-        segments = {k: kf.segment for k, kf in tracker.keyframes.items()}
-        scales = be.segment_scales(before, live_after, segments)
-        poses = np.stack(be.interpolate_non_keyframes(before, live_after, tracked, scales))
-    else:
-        poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
-    seconds = time.perf_counter() - t0
-    return RunResult(
-        poses=poses, poses_frontend=frontend_poses, poses_graph=graph_poses, timestamps=np.asarray(seq.timestamps[:n], np.float64),
-        keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=live_after,
-        methods=[r.method for r in tracker.results], lost=np.array([r.lost for r in tracker.results]),
-        skipped=skipped, n_loops=bk.graph.n_loops, n_cross_session=len(bk.cross),
-        n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=hw,
-        K=np.asarray(min(tracker.keyframes.values(), key=lambda k: k.kf_id).K),  # global_ba.refine_focal may refine it
-        relocalised=relocalised,
-        merge_scale=merge_scale, frame_seconds=frame_seconds,
-        keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe], final_adjustment=final_stats,
-        status=[frame_status(r) for r in tracker.results])
+        for loaded, good, feats in prefetched(self.prepare, range(0, self.n, self.chunk), self.ahead):
+            t_chunk = time.perf_counter()
+            waited = t_chunk - t_waited  # serial: the whole extraction; prefetched: only what tracking did not hide
+            priors = self.priors(good)
+            # per-frame share of the caller's wall time outside tracking (waiting for the chunk, priors), so
+            # that the frame times add up to the run's time in both modes
+            shared = (waited + time.perf_counter() - t_chunk) / max(len(loaded), 1)
+            for i, img, warn in loaded:
+                t_frame = time.perf_counter()
+                self.frame(i, img, warn, feats, priors)
+                self.frame_seconds.append(shared + time.perf_counter() - t_frame)
+                bar.update(1)
+            tr = self.tracker
+            bar.set_postfix(fps=f"{bar.n / max(time.perf_counter() - t0, 1e-9):.1f}",
+                            kf=len(tr.keyframes) if tr else 0, lost=tr.n_failures if tr else 0)
+            t_waited = time.perf_counter()
+        bar.close()
+        return self.result(t0)
 
-
-def _global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False
-                   ) -> tuple[dict[int, np.ndarray], dict]:
-    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``.
-
-    Returns the live keyframe poses (the pose-graph ones if the adjustment is off, fails, or follows a
-    session merge without ``global_ba.after_merge``) and the statistics ``{"track_linking": ...,
-    "global_ba": ...}`` (None where a stage did not run).
-
-    Why not after a merge: the merge bends the live run onto its closures with loosened tracking
-    edges, so its depths no longer fit its poses (a much larger reprojection RMSE before the
-    adjustment than without a merge), and the adjustment undoes the bend: on synthetic night against
-    the day run (defeat) the ATE got worse or stayed the same, never better (docs/experiments.md).
-    """
-    live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
-    for kf in live:
-        kf.T_world_cam = after[kf.kf_id]
-    gba = GlobalBAConfig(**cfg["global_ba"])
-    if merged and not gba.after_merge:  # as if the stage were off: no linking, no adjustment
-        log.info("global bundle adjustment skipped after the session merge (global_ba.after_merge)")
-        gba = replace(gba, enabled=False)
-    anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
-    link = TrackLinkingConfig(**cfg["track_linking"])
-    st = None
-    if link.enabled and gba.applies(len(live)):
-        st = link_tracks(live, K, tracker.hw, link)
-        log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
-                 st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
-    factors = bk.graph.relative_factors()
-    rot = RotationFactorConfig(**cfg["rotation_factors"])
-    if rot.enabled and gba.applies(len(live)):
-        extra = rotation_factors(live, K, rot, tracker.hw, int(cfg["seed"]))
-        log.info("%d two-view rotation factors for the final adjustment", len(extra))
-        factors = factors + extra
-    try:
-        stats = adjust_all(live, K, factors, anchors, gba, LocalBAConfig(**cfg["local_ba"]))
-    except RuntimeError as e:  # gtsam failed inside the solve, before anything was written back
-        log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
-        stats = None
-    if stats is not None:
-        log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
-                 len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
-        if "focal_after" in stats:
-            log.info("global bundle adjustment: focal length %.2f -> %.2f px", stats["focal_before"], stats["focal_after"])
-    return {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in live}, {"track_linking": st, "global_ba": stats}
-
-
-def _merge_reference(tracker: Tracker, bk: RunGraph, cfg: dict, after: dict) -> tuple[dict, Optional[float]]:
-    """Keyframe poses after the session merge (``backend.session_merge``) and its scale, or ``after``
-    and None when there is nothing to merge. Merged keyframes' depths move to the reference's unit."""
-    if not bk.cross or not cfg["backend"]["session_merge"]:
-        return after, None
-    n = bk.backfill_cross(tracker.session)
-    if n:
-        log.info("%d more cross-session closures walking back from the matches", n)
-    merged = bk.merge({k: after[k] for k in tracker.keyframes})
-    if merged is None:
-        return after, None
-    _rescale_depth(tracker.keyframes.values(), merged[0].s)
-    return merged[1], merged[0].s
-
-
-def _rescale_depth(keyframes, s: float) -> None:
-    """Keypoint depths and depth maps of merged keyframes in the reference's unit (``s`` live -> reference)."""
-    if s == 1.0:
-        return
-    for kf in keyframes:
-        if kf.feats.kp_depth is not None:
-            kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * s).astype(np.float32)
-        if kf.feats.depth is not None:
-            kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * s).astype(np.float32)
+    def result(self, t0: float) -> RunResult:
+        tracker, n = self.tracker, self.n
+        if tracker is None or not tracker.keyframes:
+            raise ValueError(f"sequence {self.seq.name}: no frame of the first {n} had enough keypoints "
+                             f"(>= {self.cfg['tracker']['min_keypoints']}) to start tracking (blank or unreadable frames?)")
+        frontend_poses = np.stack([r.T_world_cam for r in tracker.results])
+        final = solve_run(tracker, self.bk, self.cfg, self.K)
+        seconds = time.perf_counter() - t0
+        return RunResult(
+            poses=final.poses, poses_frontend=frontend_poses, poses_graph=final.poses_graph,
+            timestamps=np.asarray(self.seq.timestamps[:n], np.float64),
+            keyframes=sorted(tracker.keyframes.values(), key=lambda k: k.kf_id), kf_poses=final.kf_poses,
+            methods=[r.method for r in tracker.results], lost=np.array([r.lost for r in tracker.results]),
+            skipped=self.skipped, n_loops=self.bk.graph.n_loops, n_cross_session=len(self.bk.cross),
+            n_reinit=tracker.n_reinit, fps=n / seconds, seconds=seconds, working_size=self.hw,
+            K=np.asarray(min(tracker.keyframes.values(), key=lambda k: k.kf_id).K),  # global_ba.refine_focal may refine it
+            relocalised=self.relocalised, merge_scale=final.merge_scale, frame_seconds=self.frame_seconds,
+            keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe],
+            final_adjustment=final.final_adjustment, status=[frame_status(r) for r in tracker.results])
 
 
 class _threads:
@@ -403,10 +331,9 @@ def _u8(img: np.ndarray) -> np.ndarray:
 
 def _drain(tracker: Tracker, bk: RunGraph, source: FeatureSource, soft_anchor: bool) -> None:
     """Hand the tracker's new keyframes and edges to the back end; adopt the iSAM2 estimate."""
-    if not tracker.new_keyframes and not tracker.new_edges:
+    kfs, edges = tracker.take_new()
+    if not kfs and not edges:
         return
-    kfs, edges = tracker.new_keyframes, tracker.new_edges
-    tracker.new_keyframes, tracker.new_edges = [], []
     source.describe_places(kfs)
     for kf in kfs:
         bk.add_keyframe(kf, soft_anchor)

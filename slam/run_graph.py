@@ -16,7 +16,7 @@ from . import backend as be
 from . import place as pl
 from .matching import match
 from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions
-from .types import Keyframe
+from .types import Edge, Keyframe
 
 log = logging.getLogger(__name__)
 
@@ -130,14 +130,14 @@ class RunGraph:
         else:
             self.graph.add_keyframe(kf.kf_id, kf.T_world_cam, fixed=first)
 
-    def add_edge(self, e: dict) -> None:
-        if e["kind"] == "prior":
-            self.graph.add_pose_prior(e["i"], e["j"], e["T_i_j"], np.asarray(self.cfg["backend"]["prior_sigmas"], float))
+    def add_edge(self, e: Edge) -> None:
+        if e.kind == "prior":
+            self.graph.add_pose_prior(e.i, e.j, e.T_i_j, np.asarray(self.cfg["backend"]["prior_sigmas"], float))
         else:
-            rmse = e["rmse_px"] if np.isfinite(e["rmse_px"]) else float(self.cfg["tracker"]["pnp_max_error"])
-            depth = e["depth_median"] if np.isfinite(e["depth_median"]) and e["depth_median"] > 0 else 1.0
-            sig = be.noise_from_inliers(max(e["n_inliers"], 1), rmse, self.focal, depth)
-            self.graph.add_odometry(e["i"], e["j"], e["T_i_j"], sig)
+            rmse = e.rmse_px if np.isfinite(e.rmse_px) else float(self.cfg["tracker"]["pnp_max_error"])
+            depth = e.depth_median if np.isfinite(e.depth_median) and e.depth_median > 0 else 1.0
+            sig = be.noise_from_inliers(max(e.n_inliers, 1), rmse, self.focal, depth)
+            self.graph.add_odometry(e.i, e.j, e.T_i_j, sig)
 
     def merge(self, live: dict[int, np.ndarray]) -> Optional[tuple[Similarity, dict[int, np.ndarray]]]:
         """Bring the live session, solved alone (``live``), into the reference world with the held

@@ -63,7 +63,7 @@ class FrontendConfig:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Frame-to-keyframe tracking (slam.tracker)."""
+    """Frame-to-keyframe tracking (slam.tracking)."""
 
     ratio: float = 0.9             # Lowe ratio
     mutual: bool = True

@@ -114,3 +114,45 @@ class TrackResult:
     lost: bool = False
     reason: str = ""
     extra: dict = field(default_factory=dict)
+
+
+@dataclass
+class PoseEstimate:
+    """A frame's pose against a keyframe from matched keypoints (slam.tracking.estimate).
+
+    Attributes:
+        T: (4, 4) ``T_cur_ref``.
+        matches: (M, 2) int64 keypoint pairs (index in the keyframe, index in the frame).
+        inliers: (M,) bool, the chosen model's inliers among ``matches``.
+        n_inliers: their count (an initialisation's stand-in estimate has no matches but a count).
+        method: "pnp" or "essential".
+        rmse: reprojection RMSE of the inliers with depth (px).
+        depth: median keyframe depth of the inliers (1.0 without depth).
+        parallax: median image motion of the inliers (px).
+    """
+
+    T: np.ndarray
+    matches: np.ndarray
+    inliers: np.ndarray
+    n_inliers: int
+    method: str
+    rmse: float
+    depth: float
+    parallax: float
+
+
+@dataclass
+class Edge:
+    """A relative-pose measurement for the pose graph, ``T_i_j`` mapping keyframe j into keyframe i.
+
+    ``kind`` "odometry" (two-view geometry, with the inlier count, reprojection RMSE and median depth
+    its noise model is built from) or "prior" (PoseNet or the motion model, across a tracking loss).
+    """
+
+    kind: str
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    n_inliers: int = 0
+    rmse_px: float = float("nan")
+    depth_median: float = float("nan")

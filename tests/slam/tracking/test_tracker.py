@@ -9,9 +9,13 @@ import pytest
 from defeat.data.kitti_odometry import read_kitti_odometry
 from defeat.data.sequence import scale_intrinsics
 from slam.classical import ClassicalSource
-from slam.tracker import Tracker, TrackerConfig
+from slam.schema import TrackerConfig
+from slam.tracking import Tracker
+from slam.tracking.depth import conditioned_depth, densify
+from slam.tracking.estimate import PoseEstimator
+from slam.types import PoseEstimate
 
-DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
+DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data"
 HW = (185, 613)
 
 
@@ -60,7 +64,7 @@ def test_blank_segment_is_flagged_and_recovered(kitti):
     assert tr.n_failures >= len(blank)
     # tracking resumes after the blank frames (against the old keyframe or a new segment)
     assert any(r.method in ("pnp", "essential", "init") for r in tr.results if r.frame_index > 10)
-    assert all(e["kind"] in ("odometry", "prior") for e in tr.new_edges)
+    assert all(e.kind in ("odometry", "prior") for e in tr.new_edges)
 
 
 def test_all_blank_never_crashes(kitti):
@@ -101,17 +105,17 @@ def _two_view(n=300, seed=0):
 def test_essential_with_the_prior_step_length():
     """No depth to scale with: rotation and direction from the images, the length from the prior."""
     K, kp_r, kp_c, _, T_true = _two_view()
-    tr = Tracker(K, (192, 640), TrackerConfig())
+    est = PoseEstimator(K, (192, 640), TrackerConfig())
     T_prior = np.eye(4)
     T_prior[:3, 3] = [0.0, 0.0, -2.0]  # a constant-velocity guess: right length (2 m), rough direction
-    T, inl = tr._essential_prior_scale(kp_r, kp_c, T_prior)
+    T, inl = est.essential_prior_scale(kp_r, kp_c, T_prior)
     assert inl.mean() > 0.9
     np.testing.assert_allclose(np.linalg.norm(T[:3, 3]), 2.0, rtol=1e-9)
     t_dir = T_true[:3, 3] / np.linalg.norm(T_true[:3, 3])
     assert T[:3, 3] @ t_dir / 2.0 > 0.999
     dR = T[:3, :3].T @ T_true[:3, :3]
     assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
-    assert tr._essential_prior_scale(kp_r, kp_c, None) is None
+    assert est.essential_prior_scale(kp_r, kp_c, None) is None
 
 
 def test_densify_fills_depthless_keypoints_of_the_reference():
@@ -125,9 +129,10 @@ def test_densify_fills_depthless_keypoints_of_the_reference():
     ref = Keyframe(0, 0, "s", np.eye(4), FrameFeatures(kp_r, np.zeros((n, 4), np.float32), kp_depth=depth),
                    np.zeros((192, 640, 3), np.uint8), K)
     cur = FrameFeatures(kp_c, np.zeros((n, 4), np.float32))
-    tr = Tracker(K, (192, 640), TrackerConfig(densify_min_deg=1.0))
-    est = {"T": T_true, "matches": np.c_[np.arange(n), np.arange(n)]}
-    tr._densify(ref, cur, est)
+    m = np.c_[np.arange(n), np.arange(n)]
+    est = PoseEstimate(T=T_true, matches=m, inliers=np.ones(n, bool), n_inliers=n, method="essential", rmse=0.0,
+                       depth=1.0, parallax=0.0)
+    densify(K, TrackerConfig(densify_min_deg=1.0), ref, cur, est)
     filled = np.isfinite(ref.feats.kp_depth[n // 2:])
     assert filled.mean() > 0.5  # those with parallax >= 1 degree
     rel = np.abs(ref.feats.kp_depth[n // 2:][filled] / z_r[n // 2:][filled] - 1)
@@ -162,7 +167,7 @@ def test_pose_far_from_the_prior_in_rotation_is_rejected():
                                                        kp_depth=z_r.astype(np.float32)),
                    np.zeros((192, 640, 3), np.uint8), K)
     cur = FrameFeatures(kp_c, np.zeros((n, 4), np.float32))
-    tr = Tracker(K, (192, 640), TrackerConfig(max_rotation_change_deg=10.0))
+    pe = PoseEstimator(K, (192, 640), TrackerConfig(max_rotation_change_deg=10.0))
     m = np.c_[np.arange(n), np.arange(n)]
 
     def turned(deg):
@@ -171,12 +176,12 @@ def test_pose_far_from_the_prior_in_rotation_is_rejected():
         return T
 
     for deg, accepted in ((0.0, True), (6.0, True), (-20.0, False), (20.0, False)):
-        est = tr._geometry(ref, cur, m, ref.feats.kp_depth, turned(deg))
+        est = pe.geometry(ref, cur, m, ref.feats.kp_depth, turned(deg))
         assert (est is not None) == accepted, deg
         if accepted:
-            dR = est["T"][:3, :3].T @ T_true[:3, :3]
+            dR = est.T[:3, :3].T @ T_true[:3, :3]
             assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.1
-    assert tr._geometry(ref, cur, m, ref.feats.kp_depth, None) is not None  # no prior: no gate
+    assert pe.geometry(ref, cur, m, ref.feats.kp_depth, None) is not None  # no prior: no gate
 
 
 def test_posenet_prior_does_not_gate_the_geometry():
@@ -246,14 +251,14 @@ def test_new_keyframe_depth_keeps_well_conditioned_triangulations():
     clear = np.abs(par - t) > 0.1  # the noise moves the measured angle by a few hundredths of a degree
     none_known = np.zeros(len(kp_r), bool)
 
-    tr = Tracker(K, (192, 640), TrackerConfig(min_triangulation_deg=t, weak_triangulation_deg=0.5, min_depth_points=0))
-    z = tr._conditioned_depth(T_true, kp_r, kp_c, none_known)
+    cfg = TrackerConfig(min_triangulation_deg=t, weak_triangulation_deg=0.5, min_depth_points=0)
+    z = conditioned_depth(K, cfg, T_true, kp_r, kp_c, none_known)
     np.testing.assert_array_equal(np.isfinite(z)[clear], (par >= t)[clear])
     assert np.median(np.abs(z[np.isfinite(z)] / z_cur[np.isfinite(z), 2] - 1)) < 0.03  # 0.2 px noise at 400 px focal
 
     n_strong = int(np.isfinite(z).sum())
-    tr.cfg = dataclasses.replace(tr.cfg, min_depth_points=n_strong + 40)
-    z2 = tr._conditioned_depth(T_true, kp_r, kp_c, none_known)
+    cfg = dataclasses.replace(cfg, min_depth_points=n_strong + 40)
+    z2 = conditioned_depth(K, cfg, T_true, kp_r, kp_c, none_known)
     assert int(np.isfinite(z2).sum()) == n_strong + 40
     added = np.isfinite(z2) & ~np.isfinite(z)
     left = ~np.isfinite(z2)
@@ -261,5 +266,5 @@ def test_new_keyframe_depth_keeps_well_conditioned_triangulations():
 
     known = np.zeros(len(kp_r), bool)
     known[np.flatnonzero(~np.isfinite(z))[:40]] = True  # 40 weak points have a depth from the reference already
-    z3 = tr._conditioned_depth(T_true, kp_r, kp_c, known)
+    z3 = conditioned_depth(K, cfg, T_true, kp_r, kp_c, known)
     assert int(np.isfinite(z3).sum()) == n_strong and not np.isfinite(z3[known]).any()
