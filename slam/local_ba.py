@@ -64,6 +64,17 @@ class BAResult(NamedTuple):
     K: np.ndarray             # (3, 3) intrinsics the errors were computed with (refined focal length if asked)
 
 
+def _lm_params(iterations: int) -> "gtsam.LevenbergMarquardtParams":
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(iterations))
+    # gtsam damps with lambda * I and gives up once lambda passes 1e5. In scenes whose unit of
+    # length is small (network depth units: points ~0.1 away) reprojection Hessians reach 1e8 and
+    # more, so that bound is no damping at all: the final adjustment of a synthetic day run took
+    # 0 steps and kept every pose. A bound this high lets lambda grow until the step is accepted.
+    params.setlambdaUpperBound(LAMBDA_UPPER_BOUND)
+    return params
+
+
 def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: np.ndarray, uv: np.ndarray,
                   points: np.ndarray, n_fixed: Union[int, np.ndarray], cfg: LocalBAConfig,
                   between: Sequence[tuple] = (), refine_focal: bool = False) -> BAResult:
@@ -111,14 +122,7 @@ def bundle_adjust(poses: list[np.ndarray], K: np.ndarray, cam: np.ndarray, pt: n
         graph.add(factor(m, c, j))
     for i, j, T_ij, model in between:
         graph.add(gtsam.BetweenFactorPose3(X(i), X(j), gtsam.Pose3(np.asarray(T_ij, np.float64)), model))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(int(cfg.iterations))
-    # gtsam damps with lambda * I and gives up once lambda passes 1e5. In scenes whose unit of
-    # length is small (network depth units: points ~0.1 away) reprojection Hessians reach 1e8 and
-    # more, so that bound is no damping at all: the final adjustment of a synthetic day run took
-    # 0 steps and kept every pose. A bound this high lets lambda grow until the step is accepted.
-    params.setlambdaUpperBound(LAMBDA_UPPER_BOUND)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(cfg.iterations)).optimize()
     out_poses = [result.atPose3(X(i)).matrix() for i in range(len(poses))]
     out_pts = np.array([result.atPoint3(L(j)) for j in range(len(points))], np.float64).reshape(-1, 3)
     K_out = np.array(K, np.float64)

@@ -37,6 +37,27 @@ def distance_matrix(desc_a: np.ndarray, desc_b: np.ndarray, kind: str = "float")
     raise ValueError(f"descriptor kind must be 'float' or 'binary', got {kind!r}")
 
 
+def _match_distances(desc_a: np.ndarray, desc_b: np.ndarray, kind: str) -> torch.Tensor:
+    """(M, N) float32 distances for matching: *squared* Euclidean for float descriptors (topk, argmin and
+    the ratio test on squares need no sqrt of the whole matrix; only the two best per row are rooted)."""
+    if kind != "float":
+        return torch.from_numpy(np.ascontiguousarray(distance_matrix(desc_a, desc_b, kind), dtype=np.float32))
+    a = torch.from_numpy(np.ascontiguousarray(desc_a, dtype=np.float32))
+    b = torch.from_numpy(np.ascontiguousarray(desc_b, dtype=np.float32))
+    return torch.addmm((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :], a, b.T, alpha=-2.0).clamp_min_(0.0)
+
+
+def _outside_radius(prior_pix: np.ndarray, kp_b: np.ndarray, radius: float) -> torch.Tensor:
+    """(M, N) bool: b's keypoint j is farther than ``radius`` px from a's predicted position i
+    (rows whose prior is NaN: nowhere, they search everywhere)."""
+    prior = torch.from_numpy(np.asarray(prior_pix, dtype=np.float32).reshape(-1, 2))
+    known = torch.isfinite(prior).all(1)
+    prior = torch.where(known[:, None], prior, torch.zeros_like(prior))
+    kb = torch.from_numpy(np.asarray(kp_b, dtype=np.float32).reshape(-1, 2))
+    gap2 = (prior * prior).sum(1)[:, None] + (kb * kb).sum(1)[None, :] - 2.0 * prior @ kb.T
+    return (gap2 > float(radius) ** 2) & known[:, None]
+
+
 def match(desc_a: np.ndarray, desc_b: np.ndarray, kind: str = "float", ratio: float = 0.9,
           mutual: bool = True, prior_pix: Optional[np.ndarray] = None, radius: Optional[float] = None,
           kp_b: Optional[np.ndarray] = None, max_dist: Optional[float] = None) -> np.ndarray:
@@ -65,24 +86,11 @@ def match(desc_a: np.ndarray, desc_b: np.ndarray, kind: str = "float", ratio: fl
     m, n = len(desc_a), len(desc_b)
     if m == 0 or n == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    if kind == "float":
-        # squared distances: topk / argmin / the ratio test (on squares, ratio squared) need no sqrt
-        # of the whole (M, N) matrix; only the two best distances per row are square-rooted
-        a = torch.from_numpy(np.ascontiguousarray(desc_a, dtype=np.float32))
-        b = torch.from_numpy(np.ascontiguousarray(desc_b, dtype=np.float32))
-        d = torch.addmm((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :], a, b.T, alpha=-2.0).clamp_min_(0.0)
-    else:
-        d = torch.from_numpy(np.ascontiguousarray(distance_matrix(desc_a, desc_b, kind), dtype=np.float32))
+    d = _match_distances(desc_a, desc_b, kind)
     if prior_pix is not None and radius is not None:
         if kp_b is None:
             raise ValueError("guided matching (prior_pix, radius) needs kp_b, the keypoints of image b")
-        prior = torch.from_numpy(np.asarray(prior_pix, dtype=np.float32).reshape(-1, 2))
-        known = torch.isfinite(prior).all(1)
-        prior = torch.where(known[:, None], prior, torch.zeros_like(prior))
-        kb = torch.from_numpy(np.asarray(kp_b, dtype=np.float32).reshape(-1, 2))
-        gap2 = (prior * prior).sum(1)[:, None] + (kb * kb).sum(1)[None, :] - 2.0 * prior @ kb.T
-        far = (gap2 > float(radius) ** 2) & known[:, None]  # no prior: search everywhere
-        d.masked_fill_(far, float("inf"))
+        d.masked_fill_(_outside_radius(prior_pix, kp_b, radius), float("inf"))
     if n > 1:
         top = torch.topk(d, 2, dim=1, largest=False)
         d1, nn, d2 = top.values[:, 0], top.indices[:, 0], top.values[:, 1]

@@ -129,7 +129,8 @@ def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Opt
 def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Optional[str],
                 reference: Optional[str], make_map: bool, checkpoint_sha256: Optional[str]) -> dict:
     """:func:`write_outputs` into the staging folder ``tmp``; paths in metrics.json name ``out``."""
-    from eval.trajectory import plot_trajectories, write_kitti, write_tum
+    from eval.trajectory import write_kitti, write_tum
+
     from . import session as ses
 
     n = len(res.poses)
@@ -157,48 +158,61 @@ def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkp
         "scale": _scale_note(frontend, res), "version": __version__, "config": cfg,
         "frames_predicted": check["frames_predicted"], "frames_lost": check["frames_lost"],
     }
-    m = None
-    if seq.poses is not None and not check["finite"]:
-        metrics.update(ate_sim3=None, ate_se3=None, eval_error=check["invalid_reason"])
-    elif seq.poses is not None:
-        gt = seq.poses[:n]
-        try:
-            detailed = _evaluate(gt, res.poses)
-            m = {align: r.metrics for align, r in detailed.items()}
-            m_fe = _metrics(gt, res.poses_frontend)
-            m_pg = _metrics(gt, res.poses_graph)
-        except ValueError as e:  # e.g. a degenerate (straight, too short) path cannot be Sim(3)-aligned
-            log.warning("no trajectory metrics: %s", e)
-            metrics.update(ate_sim3=None, ate_se3=None, eval_error=str(e))
-        metrics["ate_sim3_tracked_only"] = _tracked_ate(gt, res)
-    if m is not None:
-        metrics.update(ate_sim3=m["sim3"]["ate_rmse"], ate_se3=m["se3"]["ate_rmse"],
-                       rpe_trans=m["sim3"]["rpe_trans_rmse"], rpe_rot_deg=m["sim3"]["rpe_rot_deg_rmse"],
-                       kitti_t_err_pct=m["sim3"]["kitti_t_err_pct"],
-                       kitti_r_err_deg_per_100m=m["sim3"]["kitti_r_err_deg_per_100m"],
-                       ate_sim3_frontend_only=m_fe["sim3"]["ate_rmse"], ate_sim3_pose_graph=m_pg["sim3"]["ate_rmse"],
-                       eval=m)
-        paths["plot"] = out / "trajectory.png"
-        aligned = detailed["sim3"]  # the plot shows what the ATE measured
-        plot_trajectories(aligned.gt, aligned.est_aligned, paths["plot"], errors=aligned.ate,
-                          title=f"{seq.name} [{frontend}] ATE(Sim3) {m['sim3']['ate_rmse']:.3f} m"
-                                + ("" if check["valid"] else " - INVALID RUN"))
+    if seq.poses is not None:
+        _score(seq, res, check, frontend, metrics, paths, tmp / "trajectory.png")
     ses.save_run(tmp, res.keyframes, res.kf_poses,
                  {"sequence": seq.name, "frontend": frontend, "checkpoint": checkpoint, "condition": seq.condition,
                   "working_size": list(res.working_size), "checkpoint_sha256": checkpoint_sha256 or checkpoint_digest(checkpoint)})
     paths["session"] = tmp / ses.JSON
     if make_map:
-        if all(kf.feats.depth is None for kf in res.keyframes):
-            log.warning("--map: the %s front end has no learned depth (no checkpoint); no map written", frontend)
-        else:
-            from . import mapping
-
-            mc = cfg["mapping"]
-            mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
-            paths.update({f"map_{k}": v for k, v in mapping.save_map(tmp, mesh, pcd).items()})
+        paths.update(_write_map(tmp, res, cfg, frontend))
     metrics["outputs"] = {k: str(out / Path(v).name) for k, v in paths.items()}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, default=_json_default))
     return metrics
+
+
+def _score(seq, res, check: dict, frontend: str, metrics: dict, paths: dict, plot: Path) -> None:
+    """Trajectory metrics against the ground truth into ``metrics`` and the plot (when the path allows)."""
+    from eval.trajectory import plot_trajectories
+
+    n = len(res.poses)
+    if not check["finite"]:
+        metrics.update(ate_sim3=None, ate_se3=None, eval_error=check["invalid_reason"])
+        return
+    gt = seq.poses[:n]
+    try:
+        detailed = _evaluate(gt, res.poses)
+        m = {align: r.metrics for align, r in detailed.items()}
+        m_fe = _metrics(gt, res.poses_frontend)
+        m_pg = _metrics(gt, res.poses_graph)
+    except ValueError as e:  # e.g. a degenerate (straight, too short) path cannot be Sim(3)-aligned
+        log.warning("no trajectory metrics: %s", e)
+        metrics.update(ate_sim3=None, ate_se3=None, eval_error=str(e), ate_sim3_tracked_only=_tracked_ate(gt, res))
+        return
+    metrics["ate_sim3_tracked_only"] = _tracked_ate(gt, res)
+    metrics.update(ate_sim3=m["sim3"]["ate_rmse"], ate_se3=m["se3"]["ate_rmse"],
+                   rpe_trans=m["sim3"]["rpe_trans_rmse"], rpe_rot_deg=m["sim3"]["rpe_rot_deg_rmse"],
+                   kitti_t_err_pct=m["sim3"]["kitti_t_err_pct"],
+                   kitti_r_err_deg_per_100m=m["sim3"]["kitti_r_err_deg_per_100m"],
+                   ate_sim3_frontend_only=m_fe["sim3"]["ate_rmse"], ate_sim3_pose_graph=m_pg["sim3"]["ate_rmse"],
+                   eval=m)
+    paths["plot"] = plot
+    aligned = detailed["sim3"]  # the plot shows what the ATE measured
+    plot_trajectories(aligned.gt, aligned.est_aligned, plot, errors=aligned.ate,
+                      title=f"{seq.name} [{frontend}] ATE(Sim3) {m['sim3']['ate_rmse']:.3f} m"
+                            + ("" if check["valid"] else " - INVALID RUN"))
+
+
+def _write_map(tmp: Path, res, cfg: dict, frontend: str) -> dict:
+    """The fused keyframe map's files in ``tmp`` ({} for a front end without learned depth)."""
+    if all(kf.feats.depth is None for kf in res.keyframes):
+        log.warning("--map: the %s front end has no learned depth (no checkpoint); no map written", frontend)
+        return {}
+    from . import mapping
+
+    mc = cfg["mapping"]
+    mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
+    return {f"map_{k}": v for k, v in mapping.save_map(tmp, mesh, pcd).items()}
 
 
 def _tracked_ate(gt: np.ndarray, res) -> Optional[float]:

@@ -44,3 +44,16 @@ def test_common_needs_only_the_standard_library_and_yaml():
     allowed = set(sys.stdlib_module_names) | {"yaml", "common"}
     for f in (REPO / "common").rglob("*.py"):
         assert _imported_roots(f) <= allowed, (f, _imported_roots(f) - allowed)
+
+
+def test_slam_functions_and_files_stay_small():
+    """No function in slam/ longer than 60 lines, no file longer than 400 (a reader holds each in their head)."""
+    long_funcs, long_files = [], []
+    for f in sorted((REPO / "slam").rglob("*.py")):
+        text = f.read_text()
+        if text.count("\n") > 400:
+            long_files.append(f"{f.relative_to(REPO)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
+                long_funcs.append(f"{f.relative_to(REPO)}:{node.lineno} {node.name}")
+    assert long_funcs == [] and long_files == []

@@ -157,7 +157,7 @@ def test_sift_with_track_linking(tmp_path, caplog):
     focal length, and the second pass tracks with the focal length the first one found."""
     _need_data()
     cfg = Path(__file__).resolve().parents[2] / "configs" / "slam" / "kitti_sift.yaml"
-    with caplog.at_level("INFO", logger="slam.pipeline"):
+    with caplog.at_level("INFO", logger="slam"):
         rc = main(["--sequence", "kitti_07", "--data-root", str(DATA), "--max-frames", "20", "--out", str(tmp_path),
                    "--frontend", "sift", "--config", str(cfg), "--quiet", "--set", "frontend.max_width=613"])
     assert rc == 0
@@ -182,7 +182,7 @@ def test_rotation_factors_and_rescaled_frames_end_to_end(tmp_path, caplog):
     """Both options of the final solve switched on for a short ORB run: the factors reach the adjustment
     (from the first pass here: one pass without refine_focal) and every frame still gets a finite pose."""
     _need_data()
-    with caplog.at_level("INFO", logger="slam.pipeline"):
+    with caplog.at_level("INFO", logger="slam"):
         rc = main(["--sequence", "kitti_07", "--data-root", str(DATA), "--max-frames", "12", "--out", str(tmp_path),
                    *FAST, "--set", "keyframe.max_frames=5", "--set", "rotation_factors.enabled=true",
                    "--set", "rotation_factors.from_pass=1", "--set", "backend.rescale_non_keyframes=true"])
