@@ -9,7 +9,7 @@ For each i the anchor is matched against the positive and against the negative t
 matches a night keyframe against a day one: frames resized to the run's working size
 (``slam.pipeline.working_size``: ``frontend.size``, else the network input ``frontend.net_size``,
 else the image), features from the front end's ``extract`` and ``describe_places``, mutual nearest
-neighbours of the place descriptors with the Lowe ratio ``place.ratio`` (``slam.matching.match``).
+neighbours of the place descriptors with the Lowe ratio ``place.ratio`` (``slam.frontend.matching.match``).
 Those matches then face a fundamental matrix (no depth or calibration needed): MAGSAC++
 (``cv2.findFundamentalMat``: MAGSAC score, sigma-consensus local optimisation and polishing, as the
 ``cv2.USAC_MAGSAC`` flag does) with the inlier threshold ``--threshold`` px at the working size,
@@ -34,10 +34,10 @@ from defeat import __version__
 from defeat.data.errors import DatasetError
 from defeat.data.sequence import Sequence
 
-from .classical import FeatureSource
 from .config import load_config
-from .frontend import build_source, default_checkpoint, load_predictor
-from .matching import match
+from .frontend.build import build_source, default_checkpoint, load_predictor
+from .frontend.classical import FeatureSource
+from .frontend.matching import match
 from .pipeline import _load_chunk, _u8, working_size
 from .types import FrameFeatures, Keyframe
 

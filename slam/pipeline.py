@@ -2,10 +2,10 @@
 
 With a reference run, cross-session closures are verified while the run goes (retrieved by
 appearance, then also along the reference's sequence from the last match) but only used at the
-end, when the run solved alone is merged into the reference by a Sim(3) (slam.merge). A merged run
-keeps that result; only runs that were not merged get the final bundle adjustment (slam.final_solve).
+end, when the run solved alone is merged into the reference by a Sim(3) (slam.backend.merge). A merged run
+keeps that result; only runs that were not merged get the final bundle adjustment (slam.backend.final_solve).
 
-The pose graph and the closures of a run live in slam.run_graph. Kept apart from the CLI (slam.run)
+The pose graph and the closures of a run live in slam.backend.run_graph. Kept apart from the CLI (slam.run)
 so tests and benchmarks can call :func:`run_sequence` directly.
 """
 from __future__ import annotations
@@ -22,10 +22,10 @@ import torch
 from defeat.data.errors import DatasetError
 from defeat.data.sequence import Sequence, scale_intrinsics
 
-from .classical import FeatureSource
-from .final_solve import solve_run
-from .prefetch import prefetched
-from .run_graph import RunGraph
+from .backend.final_solve import solve_run
+from .backend.run_graph import RunGraph
+from .frontend.classical import FeatureSource
+from .frontend.prefetch import prefetched
 from .schema import KeyframeCriteria, LocalBAConfig, TrackerConfig
 from .tracking import Tracker
 from .types import Keyframe, TrackResult

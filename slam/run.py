@@ -131,7 +131,7 @@ def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkp
     """:func:`write_outputs` into the staging folder ``tmp``; paths in metrics.json name ``out``."""
     from eval.trajectory import write_kitti, write_tum
 
-    from . import session as ses
+    from .io import session as ses
 
     n = len(res.poses)
     paths = {"trajectory_kitti": tmp / "trajectory.kitti.txt", "trajectory_tum": tmp / "trajectory.tum.txt",
@@ -208,7 +208,7 @@ def _write_map(tmp: Path, res, cfg: dict, frontend: str) -> dict:
     if all(kf.feats.depth is None for kf in res.keyframes):
         log.warning("--map: the %s front end has no learned depth (no checkpoint); no map written", frontend)
         return {}
-    from . import mapping
+    from .io import mapping
 
     mc = cfg["mapping"]
     mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
@@ -274,9 +274,9 @@ def _main(args) -> int:
     import torch
 
     from defeat.data.registry import open_sequence
-    from . import session as ses
     from .config import load_config
-    from .frontend import build_source, default_checkpoint, load_predictor
+    from .frontend.build import build_source, default_checkpoint, load_predictor
+    from .io import session as ses
     from .pipeline import REFERENCE_ID_OFFSET, run_self_calibrated
 
     cfg = load_config(args.config, args.overrides)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
-# The front ends slam.frontend.build_source can build.
+# The front ends slam.frontend.build.build_source can build.
 FRONTEND_KINDS = ("defeat", "orb", "sift", "xfeat")
 FrontendKind = Literal["defeat", "orb", "sift", "xfeat"]
 Sigmas = tuple[float, float, float, float, float, float]   # rotation (rad) x3, translation (m) x3
@@ -18,7 +18,7 @@ Sigmas = tuple[float, float, float, float, float, float]   # rotation (rad) x3, 
 
 @dataclass(frozen=True)
 class KeypointConfig:
-    """Where the defeat front end samples descriptors from its dense map (slam.keypoints.detect)."""
+    """Where the defeat front end samples descriptors from its dense map (slam.frontend.keypoints.detect)."""
 
     method: Literal["corners", "saliency", "grid"] = "corners"  # corners: Shi-Tomasi on a CLAHE image
     n: int = 1000
@@ -33,7 +33,7 @@ class KeypointConfig:
 
 @dataclass(frozen=True)
 class ClassicalConfig:
-    """ORB / SIFT baselines (slam.classical.ClassicalSource)."""
+    """ORB / SIFT baselines (slam.frontend.classical.ClassicalSource)."""
 
     n_features: int = 2000
     clahe: bool = False           # plain OpenCV baselines: no contrast normalisation
@@ -92,7 +92,7 @@ class TrackerConfig:
 
 @dataclass(frozen=True)
 class KeyframeCriteria:
-    """A new keyframe is made when any one threshold is crossed (slam.keyframes.need_keyframe).
+    """A new keyframe is made when any one threshold is crossed (slam.tracking.keyframes.need_keyframe).
 
     Attributes:
         max_parallax_px: median image motion of the inlier matches since the keyframe.
@@ -111,7 +111,7 @@ class KeyframeCriteria:
 
 @dataclass(frozen=True)
 class LocalBAConfig:
-    """Sliding-window bundle adjustment at each new keyframe (slam.local_ba, gtsam)."""
+    """Sliding-window bundle adjustment at each new keyframe (slam.optim.local_ba, gtsam)."""
 
     enabled: bool = True
     window: int = 8                # keyframes adjusted together, newest included ...
@@ -125,7 +125,7 @@ class LocalBAConfig:
 
 @dataclass(frozen=True)
 class TrackLinkingConfig:
-    """Before global_ba: match keyframes min_gap..max_gap apart and join their tracks (slam.track_linking).
+    """Before global_ba: match keyframes min_gap..max_gap apart and join their tracks (slam.optim.track_linking).
     On in kitti_sift.yaml and kitti.yaml (ORB, stricter)."""
 
     enabled: bool = False
@@ -140,7 +140,7 @@ class TrackLinkingConfig:
 
 @dataclass(frozen=True)
 class GlobalBAConfig:
-    """Final adjustment of all live keyframes and tracks with the pose graph's closures (slam.global_ba)."""
+    """Final adjustment of all live keyframes and tracks with the pose graph's closures (slam.optim.global_ba)."""
 
     enabled: bool = True
     iterations: int = 15
@@ -162,7 +162,7 @@ class GlobalBAConfig:
 @dataclass(frozen=True)
 class RotationFactorConfig:
     """Final adjustment: relative rotations of consecutive keyframes from the essential matrix of all
-    their matches (slam.rotation_factors); on in kitti_sift.yaml, with global_ba.held_at 0.4."""
+    their matches (slam.optim.rotation_factors); on in kitti_sift.yaml, with global_ba.held_at 0.4."""
 
     enabled: bool = False
     from_pass: int = 2             # with global_ba.focal_passes: first pass (1-based) that gets the factors
@@ -174,7 +174,7 @@ class RotationFactorConfig:
 
 @dataclass(frozen=True)
 class BackendConfig:
-    """The pose graph (slam.backend) and the session merge (slam.merge)."""
+    """The pose graph (slam.backend.pose_graph) and the session merge (slam.backend.merge)."""
 
     robust: Literal["cauchy", "huber", "none"] = "cauchy"
     robust_param: float = 1.0
@@ -192,7 +192,7 @@ class BackendConfig:
 
 @dataclass(frozen=True)
 class PlaceConfig:
-    """Loop and cross-session closures: retrieval and verification (slam.place)."""
+    """Loop and cross-session closures: retrieval and verification (slam.backend.place)."""
 
     enabled: bool = True
     exclude_recent: int = 15       # keyframes this close in id are neighbours, not a loop
@@ -210,7 +210,7 @@ class PlaceConfig:
 
 @dataclass(frozen=True)
 class MappingConfig:
-    """Keyframe fusion into the Open3D map (slam.mapping.fuse_keyframes)."""
+    """Keyframe fusion into the Open3D map (slam.io.mapping.fuse_keyframes)."""
 
     voxel: float = 0.1
     trunc: Optional[float] = None  # None: 4 voxels

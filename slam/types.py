@@ -71,7 +71,7 @@ class Keyframe:
         timestamp: seconds.
         segment: tracking segment it belongs to (a new one starts after each tracking loss).
         landmarks: (M,) int64 track id of each keypoint for the local bundle adjustment (-1: none),
-            or None before the tracker assigns them (slam.local_ba).
+            or None before the tracker assigns them (slam.optim.local_ba).
     """
 
     kf_id: int

@@ -14,10 +14,10 @@ import numpy as np
 
 from ..geometry_est import (backproject, pose_essential, pose_pnp, project, reprojection_errors, rotation_angle_deg,
                             scaled_pose, transform)
-from ..keyframes import median_parallax
-from ..matching import match
+from ..frontend.matching import match
 from ..schema import TrackerConfig
 from ..types import FrameFeatures, Keyframe, PoseEstimate
+from .keyframes import median_parallax
 
 log = logging.getLogger(__name__)
 

@@ -11,12 +11,12 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from ..frontend.matching import match
 from ..geometry_est import inv_pose, scaled_pose
-from ..keyframes import median_parallax
-from ..matching import match
 from ..types import FrameFeatures, Keyframe
 from .depth import triangulated_depth
 from .estimate import PoseEstimator
+from .keyframes import median_parallax
 
 
 class Initialisation(NamedTuple):

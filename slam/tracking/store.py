@@ -10,7 +10,7 @@ from typing import Iterator
 import numpy as np
 
 from ..geometry_est import inv_pose, nearest_rotation
-from ..local_ba import associate
+from ..optim.local_ba import associate
 from ..types import FrameFeatures, Keyframe
 
 
@@ -55,7 +55,7 @@ class KeyframeStore:
         return sorted(kfs, key=lambda k: k.kf_id)
 
     def join(self, a: Keyframe, b: Keyframe, pairs: np.ndarray) -> None:
-        """Join the landmark tracks of the matched keypoints ``pairs`` (K, 2) (slam.local_ba.associate)."""
+        """Join the landmark tracks of the matched keypoints ``pairs`` (K, 2) (slam.optim.local_ba.associate)."""
         self.next_landmark = associate(a, b, pairs, self.next_landmark)
 
     def set_poses(self, poses: dict[int, np.ndarray]) -> None:

@@ -1,14 +1,14 @@
 """Keyframe tracking of one session: each frame against the reference keyframe, new keyframes, edges.
 
 Per frame: a pose prior (constant velocity, or PoseNet when the motion model is not enough), the pose
-against the reference keyframe (:mod:`.estimate`), and the keyframe policy (slam.keyframes). When
+against the reference keyframe (:mod:`.estimate`), and the keyframe policy (slam.tracking.keyframes). When
 geometry fails the pose comes from the prior and the frame is flagged ``lost``; after ``lost_after``
 such frames a new keyframe starts a new segment, linked to the old one by the prior, so the run never
 stops. Monocular front ends initialise first (:mod:`.initialise`) and give new keyframes triangulated
 depths (:mod:`.depth`).
 
 At each new keyframe the last ``local_ba.window`` keyframes of the segment and the landmark tracks
-they share are bundle-adjusted (slam.local_ba), the oldest ``local_ba.fixed`` held; the adjusted
+they share are bundle-adjusted (slam.optim.local_ba), the oldest ``local_ba.fixed`` held; the adjusted
 depths are what the next frames are tracked on, and the odometry edges the back end gets are the
 adjusted relative poses. The keyframes themselves live in the :class:`.store.KeyframeStore`.
 """
@@ -20,13 +20,13 @@ from typing import Callable, Optional, Union
 import numpy as np
 
 from ..geometry_est import inv_pose, nearest_rotation
-from ..keyframes import need_keyframe
-from ..local_ba import refine_window
+from ..optim.local_ba import refine_window
 from ..schema import KeyframeCriteria, LocalBAConfig, TrackerConfig
 from ..types import Edge, FrameFeatures, Keyframe, PoseEstimate, TrackResult
 from .depth import densify, new_keyframe_depth
 from .estimate import PoseEstimator
 from .initialise import Initialisation, try_initialise
+from .keyframes import need_keyframe
 from .store import KeyframeStore
 
 log = logging.getLogger(__name__)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import torch
 
-from slam.frontend import default_checkpoint
+from slam.frontend.build import default_checkpoint
 
 ASSETS = Path(__file__).resolve().parents[2] / "defeat" / "assets"
 

@@ -81,8 +81,8 @@ def test_checkpoint_that_cannot_be_used(which, words, nan_checkpoint, truncated_
 
 
 def _session(folder: Path) -> Path:
-    """A saved ORB session of two fake keyframes (the format slam.session writes)."""
-    from slam import session as ses
+    """A saved ORB session of two fake keyframes (the format slam.io.session writes)."""
+    from slam.io import session as ses
     from slam.types import FrameFeatures, Keyframe
 
     rng = np.random.default_rng(0)
@@ -176,10 +176,10 @@ def test_every_numeric_config_key_has_a_range():
 
 
 def test_front_end_names_agree_with_the_factory():
-    import slam.frontend
+    import slam.frontend.build
     from slam.config import FRONTEND_KINDS
 
-    assert set(getattr(slam.frontend, "FRONTENDS", ("defeat", "orb", "sift"))) <= set(FRONTEND_KINDS)
+    assert set(getattr(slam.frontend.build, "FRONTENDS", ("defeat", "orb", "sift"))) <= set(FRONTEND_KINDS)
 
 
 def test_non_finite_pose_or_missing_verdict_makes_a_run_invalid():

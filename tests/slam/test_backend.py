@@ -1,4 +1,4 @@
-"""slam.backend: pose-graph optimisation on synthetic loops and gtsam's real KITTI 00 VO poses."""
+"""slam.backend.pose_graph: pose-graph optimisation on synthetic loops and gtsam's real KITTI 00 VO poses."""
 from __future__ import annotations
 
 import os
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.backend import PoseGraph, interpolate_non_keyframes, noise_from_inliers, segment_scales
+from slam.backend.pose_graph import PoseGraph, interpolate_non_keyframes, noise_from_inliers, segment_scales
 
 ODO_SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])
 LOOP_SIGMAS = ODO_SIGMAS

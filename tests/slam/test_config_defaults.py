@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 
 from common.config import defaults as schema_defaults
-from slam import keypoints, mapping
-from slam.backend import PoseGraph
-from slam.classical import ClassicalSource
+from slam.frontend import keypoints
+from slam.io import mapping
+from slam.backend.merge import MergeConfig
+from slam.backend.place import PlaceDatabase, verify_candidate
+from slam.backend.pose_graph import PoseGraph
 from slam.config import load_config
-from slam.merge import MergeConfig
+from slam.frontend.classical import ClassicalSource
 from slam.pipeline import make_tracker
-from slam.place import PlaceDatabase, verify_candidate
 from slam.schema import KeyframeCriteria, LocalBAConfig, SlamConfig, TrackerConfig
 
 
@@ -77,7 +78,7 @@ def test_tracker_from_the_config_equals_defaults(cfg):
 
 
 def test_merge_config_defaults_match_schema(cfg):
-    """slam.run_graph.RunGraph.merge: MergeConfig(backend.merge_min_spread, merge_robust_param, merge_live_sigma_scale)."""
+    """slam.backend.run_graph.RunGraph.merge: MergeConfig(backend.merge_min_spread, merge_robust_param, merge_live_sigma_scale)."""
     b = cfg["backend"]
     sec = {k: b[k] for k in ("merge_min_spread", "merge_robust_param", "merge_live_sigma_scale")}
     _assert_same("backend", sec, _field_defaults(MergeConfig),
@@ -86,21 +87,21 @@ def test_merge_config_defaults_match_schema(cfg):
 
 
 def test_pose_graph_defaults_match_schema(cfg):
-    """slam.run_graph.RunGraph: PoseGraph(robust=backend.robust, robust_param=backend.robust_param)."""
+    """slam.backend.run_graph.RunGraph: PoseGraph(robust=backend.robust, robust_param=backend.robust_param)."""
     b = cfg["backend"]
     _assert_same("backend", {k: b[k] for k in ("robust", "robust_param")}, _arg_defaults(PoseGraph.__init__))
     assert PoseGraph().robust_param == PoseGraph(robust=b["robust"], robust_param=b["robust_param"]).robust_param
 
 
 def test_verify_candidate_defaults_match_schema(cfg):
-    """slam.run_graph.RunGraph._verify: retrieved (not guided) candidates, and the run's seed."""
+    """slam.backend.run_graph.RunGraph._verify: retrieved (not guided) candidates, and the run's seed."""
     p = cfg["place"]
     sec = {k: p[k] for k in ("ratio", "max_error_px", "min_inliers", "min_inlier_ratio")}
     _assert_same("place", {**sec, "seed": cfg["seed"]}, _arg_defaults(verify_candidate))
 
 
 def test_place_query_defaults_match_schema(cfg):
-    """slam.run_graph.RunGraph._closures: PlaceDatabase.query(exclude_recent, top_k, min_score)."""
+    """slam.backend.run_graph.RunGraph._closures: PlaceDatabase.query(exclude_recent, top_k, min_score)."""
     p = cfg["place"]
     _assert_same("place", {k: p[k] for k in ("exclude_recent", "top_k", "min_score")},
                  _arg_defaults(PlaceDatabase.query))
@@ -112,7 +113,7 @@ def test_mapping_defaults_match_schema(cfg):
 
 
 def test_keypoint_defaults_match_schema(cfg):
-    """slam.frontend.DeFeatSource: keypoints.detect(image, dense, method, **frontend.keypoints)."""
+    """slam.frontend.build.DeFeatSource: keypoints.detect(image, dense, method, **frontend.keypoints)."""
     kp = dict(cfg["frontend"]["keypoints"])
     assert kp.pop("method") == "corners"
     _assert_same("frontend.keypoints", kp, _arg_defaults(keypoints.detect_corners))
@@ -125,7 +126,7 @@ def test_keypoint_defaults_match_schema(cfg):
 
 
 def test_classical_defaults_match_schema(cfg):
-    """slam.frontend.build_source: ClassicalSource(kind, n_features, clahe, predictor, cells, fast_threshold)."""
+    """slam.frontend.build.build_source: ClassicalSource(kind, n_features, clahe, predictor, cells, fast_threshold)."""
     _assert_same("frontend.classical", cfg["frontend"]["classical"], _arg_defaults(ClassicalSource.__init__))
 
 

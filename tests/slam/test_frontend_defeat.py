@@ -11,7 +11,7 @@ from defeat.config import DEFAULTS
 from defeat.data.kitti_odometry import read_kitti_odometry
 from defeat.predict import DeFeatPredictor
 from slam.config import load_config
-from slam.frontend import DeFeatSource, build_source
+from slam.frontend.build import DeFeatSource, build_source
 from slam.pipeline import run_sequence
 from slam.run import main
 
@@ -92,7 +92,7 @@ def test_extract_at_twice_the_network_size(predictor):
     the same values as sampling maps upsampled to the image (bilinear, pixel centres)."""
     import torch.nn.functional as F
 
-    from slam.keypoints import sample_descriptors
+    from slam.frontend.keypoints import sample_descriptors
 
     rng = np.random.default_rng(1)
     img = rng.random((128, 384, 3)).astype(np.float32)
@@ -126,7 +126,7 @@ def test_extract_at_twice_the_network_size(predictor):
 def test_net_size_runs_the_networks_at_that_size(tmp_path):
     """``frontend.net_size``: the checkpoint's DispNet/FeatNet run at the chosen size, which becomes the
     working size; the dense maps then have the image's resolution."""
-    from slam.frontend import load_predictor
+    from slam.frontend.build import load_predictor
     from slam.pipeline import working_size
 
     torch.manual_seed(0)
@@ -146,8 +146,8 @@ def test_place_descriptors_at_the_trained_size(tmp_path):
     """Tracking above the trained size: new keyframes get place descriptors and a global descriptor from
     FeatNet run at the trained size (equal to a predictor left at that size); at the trained size the
     tracking descriptors serve and nothing is added."""
-    from slam.keypoints import sample_descriptors
-    from slam.place import dense_global_descriptor
+    from slam.backend.place import dense_global_descriptor
+    from slam.frontend.keypoints import sample_descriptors
     from slam.types import Keyframe
 
     base = DeFeatPredictor.from_config(_cfg(), seed=0)

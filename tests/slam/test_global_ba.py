@@ -3,8 +3,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from slam.global_ba import GlobalBAConfig, adjust_all, held_start, shared_tracks
-from slam.local_ba import LocalBAConfig
+from slam.optim.global_ba import GlobalBAConfig, adjust_all, held_start, shared_tracks
+from slam.optim.local_ba import LocalBAConfig
 
 from test_local_ba import K, _kf, _observe, _pose_err, _rot  # same folder: pytest puts it on sys.path
 

@@ -2,8 +2,8 @@
 import numpy as np
 import torch
 
-from slam.keyframes import KeyframeCriteria, median_parallax, need_keyframe
-from slam.keypoints import descriptor_saliency, detect_corners, sample_descriptors, select_spread
+from slam.frontend.keypoints import descriptor_saliency, detect_corners, sample_descriptors, select_spread
+from slam.tracking.keyframes import KeyframeCriteria, median_parallax, need_keyframe
 
 
 def test_sample_descriptors_matches_manual_bilinear():

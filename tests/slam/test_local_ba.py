@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slam.local_ba import LocalBAConfig, associate, bundle_adjust, refine_window, observation_errors
+from slam.optim.local_ba import LocalBAConfig, associate, bundle_adjust, refine_window, observation_errors
 from slam.types import FrameFeatures, Keyframe
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 96], [0, 0, 1]])

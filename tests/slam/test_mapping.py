@@ -1,11 +1,11 @@
-"""slam.mapping: TSDF fusion of exactly rendered depth of a known room, checked against its surfaces."""
+"""slam.io.mapping: TSDF fusion of exactly rendered depth of a known room, checked against its surfaces."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.mapping import fuse_keyframes, o3d, save_map
+from slam.io.mapping import fuse_keyframes, o3d, save_map
 from slam.types import FrameFeatures, Keyframe
 
 H, W = 60, 80

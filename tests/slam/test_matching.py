@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from slam.matching import distance_matrix, match
+from slam.frontend.matching import distance_matrix, match
 
 
 def _brute(A, B, dist, ratio, mutual, allowed=None):

@@ -1,4 +1,4 @@
-"""slam.merge: a live session brought into its reference by a Sim(3) and one pose graph."""
+"""slam.backend.merge: a live session brought into its reference by a Sim(3) and one pose graph."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 from test_backend import _circle as _loop, _pose  # same circle and pose helpers as the pose-graph tests
 
 from eval.trajectory.align import umeyama
-from slam.backend import PoseGraph
-from slam.merge import (CrossClosure, MergeConfig, Similarity, fit_similarity, merge_sessions, merged_graph,
+from slam.backend.pose_graph import PoseGraph
+from slam.backend.merge import (CrossClosure, MergeConfig, Similarity, fit_similarity, merge_sessions, merged_graph,
                         robust_similarity, scaled_edge)
 
 ODO = np.array([0.002, 0.002, 0.002, 0.01, 0.01, 0.01])

@@ -1,4 +1,4 @@
-"""slam.place: global descriptors, retrieval and geometric verification."""
+"""slam.backend.place: global descriptors, retrieval and geometric verification."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.matching import match
-from slam.place import (PlaceDatabase, dense_global_descriptor, global_descriptor, keypoint_global_descriptor,
+from slam.frontend.matching import match
+from slam.backend.place import (PlaceDatabase, dense_global_descriptor, global_descriptor, keypoint_global_descriptor,
                         verify_candidate)
 from slam.types import FrameFeatures, Keyframe
 
@@ -169,7 +169,7 @@ def test_verify_matches_place_descriptors():
 def test_verify_prefers_keypoint_depth():
     """The candidate's keypoint depths (bundle-adjusted) win over its dense map; the map fills the
     keypoints that have none."""
-    from slam.place import _match_depth
+    from slam.backend.place import _match_depth
 
     query, cand, T_q_c = _two_view(seed=9)
     kp = cand.feats.keypoints.astype(np.float64)
@@ -226,7 +226,7 @@ def test_robotcar_day_night_classical_retrieval():
 
 
 def test_sequence_candidates_follow_the_last_match():
-    from slam.place import sequence_candidates
+    from slam.backend.place import sequence_candidates
     order = list(range(100, 120))
     assert sequence_candidates(order, 105, gap=0, ahead=2, window=5) == [104, 105, 106, 107, 108]
     assert sequence_candidates(order, 105, gap=3, ahead=2, window=5) == list(range(104, 112))  # widens with the gap
@@ -238,7 +238,7 @@ def test_sequence_candidates_follow_the_last_match():
 
 
 def test_backward_matches_walk_back_from_each_match():
-    from slam.place import backward_matches
+    from slam.backend.place import backward_matches
     order = list(range(100, 130))
     truth = {k: 100 + 2 * k for k in range(12)}  # live keyframe k shows reference keyframe 100 + 2k
     calls = []

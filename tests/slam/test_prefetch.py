@@ -1,4 +1,4 @@
-"""slam.prefetch: order, look-ahead bound, overlap with the consumer, errors, early stop."""
+"""slam.frontend.prefetch: order, look-ahead bound, overlap with the consumer, errors, early stop."""
 from __future__ import annotations
 
 import threading
@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from slam.prefetch import prefetched
+from slam.frontend.prefetch import prefetched
 
 
 @pytest.mark.parametrize("ahead", [0, 1, 3])

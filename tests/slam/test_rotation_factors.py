@@ -4,11 +4,11 @@ import cv2
 import numpy as np
 import pytest
 
-from slam.global_ba import GlobalBAConfig, adjust_all
-from slam.local_ba import LocalBAConfig
-from slam.pipeline import pass_config
 from slam.config import load_config
-from slam.rotation_factors import FREE_TRANSLATION_SIGMA, RotationFactorConfig, rotation_factors, two_view_rotation
+from slam.optim.global_ba import GlobalBAConfig, adjust_all
+from slam.optim.local_ba import LocalBAConfig
+from slam.optim.rotation_factors import FREE_TRANSLATION_SIGMA, RotationFactorConfig, rotation_factors, two_view_rotation
+from slam.pipeline import pass_config
 from slam.types import FrameFeatures, Keyframe
 
 from test_global_ba import _chain, _drifted_keyframes  # same folder: pytest puts it on sys.path

@@ -105,7 +105,7 @@ def test_config_errors(capsys):
 
 def test_defeat_without_or_with_bad_checkpoint(tmp_path, capsys):
     _need_data()
-    import slam.frontend as fe
+    import slam.frontend.build as fe
     if fe.default_checkpoint() is None:
         assert main(["--sequence", "kitti_07", "--data-root", str(DATA), "--frontend", "defeat", "--quiet"]) == 2
         assert "checkpoint" in capsys.readouterr().err

@@ -1,13 +1,13 @@
-"""slam.run_graph: a run's pose graph and closures, on a two-view scene with a known relative pose."""
+"""slam.backend.run_graph: a run's pose graph and closures, on a two-view scene with a known relative pose."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 from test_place import K, _two_view  # the tilted-plane scene of the verification tests
 
+from slam.backend.run_graph import RunGraph
 from slam.config import load_config
 from slam.pipeline import REFERENCE_ID_OFFSET
-from slam.run_graph import RunGraph
 
 
 def _scene(session_merge: bool):

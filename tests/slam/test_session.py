@@ -1,4 +1,4 @@
-"""slam.session: saved runs round-trip exactly and refuse incompatible or missing files."""
+"""slam.io.session: saved runs round-trip exactly and refuse incompatible or missing files."""
 from __future__ import annotations
 
 import json
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from defeat.data.errors import DatasetError
-from slam.session import load_run, save_run
+from slam.io.session import load_run, save_run
 from slam.types import FrameFeatures, Keyframe
 
 H, W = 12, 16

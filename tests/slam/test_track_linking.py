@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 
 from slam.geometry_est import sampson_distance
-from slam.track_linking import TrackLinkingConfig, join_tracks, link_tracks, pair_matches
+from slam.optim.track_linking import TrackLinkingConfig, join_tracks, link_tracks, pair_matches
 from slam.types import FrameFeatures, Keyframe
 
 from test_global_ba import _chain  # same folder: pytest puts it on sys.path

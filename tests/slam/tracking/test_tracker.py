@@ -8,7 +8,7 @@ import pytest
 
 from defeat.data.kitti_odometry import read_kitti_odometry
 from defeat.data.sequence import scale_intrinsics
-from slam.classical import ClassicalSource
+from slam.frontend.classical import ClassicalSource
 from slam.schema import TrackerConfig
 from slam.tracking import Tracker
 from slam.tracking.depth import conditioned_depth, densify

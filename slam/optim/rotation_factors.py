@@ -24,10 +24,10 @@ from typing import Optional
 import gtsam
 import numpy as np
 
-from .geometry_est import inv_pose, pose_essential
-from .matching import match
-from .schema import RotationFactorConfig
-from .types import Keyframe
+from ..frontend.matching import match
+from ..geometry_est import inv_pose, pose_essential
+from ..schema import RotationFactorConfig
+from ..types import Keyframe
 
 FREE_TRANSLATION_SIGMA = 1e3  # m: the factor's translation part carries no information
 

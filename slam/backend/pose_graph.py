@@ -21,7 +21,7 @@ from typing import Iterable, Optional
 import gtsam
 import numpy as np
 
-from .geometry_est import nearest_rotation
+from ..geometry_est import nearest_rotation
 
 # Sigmas of a fixed keyframe's prior: small enough to pin it, large enough to keep the system well conditioned.
 FIXED_SIGMAS = np.full(6, 1e-5)

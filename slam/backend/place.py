@@ -203,7 +203,7 @@ def backward_matches(live_ids: list[int], order: list[int], matched: dict[int, i
 
 
 def _default_matcher() -> Callable:
-    from slam.matching import match
+    from slam.frontend.matching import match
     return match
 
 
@@ -227,7 +227,7 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
     Args:
         query, cand: keyframes; ``cand`` needs keypoint depths (``feats.kp_depth``, used where finite) or a
             depth map (``feats.depth``, for the rest). Both match their ``feats.place_descriptors``.
-        matcher: ``match(desc_a, desc_b, kind=..., ratio=...) -> (K, 2)`` index pairs; defaults to slam.matching.match.
+        matcher: ``match(desc_a, desc_b, kind=..., ratio=...) -> (K, 2)`` index pairs; defaults to slam.frontend.matching.match.
         min_inliers: fewer PnP inliers than this rejects the candidate.
         ratio: Lowe ratio for the matcher (1.0: mutual nearest neighbours only; day/night
             descriptors rarely pass Lowe's test).

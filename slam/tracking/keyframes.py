@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .schema import KeyframeCriteria
+from ..schema import KeyframeCriteria
 
 
 def median_parallax(kp_ref: np.ndarray, kp_cur: np.ndarray) -> float:

@@ -3,7 +3,7 @@
 Loop closures go into the graph as they are verified. With a reference session, cross-session
 closures are verified while the run goes (retrieved by appearance, then also along the
 reference's sequence from the last match) but held in ``cross`` until :meth:`RunGraph.merge`
-brings the run, solved alone, into the reference world (slam.merge).
+brings the run, solved alone, into the reference world (slam.backend.merge).
 """
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from typing import Optional
 
 import numpy as np
 
-from . import backend as be
+from ..frontend.matching import match
+from ..types import Edge, Keyframe
+from . import pose_graph as be
 from . import place as pl
-from .matching import match
 from .merge import CrossClosure, MergeConfig, Similarity, merge_sessions
-from .types import Edge, Keyframe
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,7 @@ class RunGraph:
 
     def merge(self, live: dict[int, np.ndarray]) -> Optional[tuple[Similarity, dict[int, np.ndarray]]]:
         """Bring the live session, solved alone (``live``), into the reference world with the held
-        cross-session closures (slam.merge); the merged graph replaces the live one. None: nothing to merge."""
+        cross-session closures (slam.backend.merge); the merged graph replaces the live one. None: nothing to merge."""
         b = self.cfg["backend"]
         mc = MergeConfig(float(b["merge_min_spread"]), float(b["merge_robust_param"]),
                          float(b["merge_live_sigma_scale"]))

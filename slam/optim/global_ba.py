@@ -10,7 +10,7 @@ take up a gradual change of scale along the loop, which is what a Sim(3) graph w
 Pose-graph edges between keyframes that share enough tracks are left out: the reprojections of
 those tracks hold the same information, and counting it twice would pin the drifted scale.
 Keyframes with few shared tracks (tracking loss, PoseNet links) keep their edges, so every pose
-stays constrained. Closures and two-view rotation factors (slam.rotation_factors) are always kept.
+stays constrained. Closures and two-view rotation factors (slam.optim.rotation_factors) are always kept.
 ``held`` consecutive live keyframes (the first ones, or ``held_at`` into the run) and every reference
 keyframe stay where the pose graph put them (gauge and scale).
 """
@@ -21,9 +21,9 @@ from typing import Optional
 
 import numpy as np
 
+from ..schema import GlobalBAConfig
+from ..types import Keyframe
 from .local_ba import LocalBAConfig, bundle_adjust, gather_tracks, observation_errors, summarise, write_back
-from .schema import GlobalBAConfig
-from .types import Keyframe
 
 
 def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:
@@ -31,7 +31,7 @@ def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:
     all ``held`` fit.
 
     Why not always the first: they are held at the poses tracking gave them, and at the slow start of
-    a drive those carry the least parallax; with rotation factors (slam.rotation_factors) the first
+    a drive those carry the least parallax; with rotation factors (slam.optim.rotation_factors) the first
     turn of KITTI 07 then came out short, and holding keyframes later in the run shrank that error
     (docs/experiments.md)."""
     if not 0.0 <= cfg.held_at <= 1.0:

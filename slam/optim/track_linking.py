@@ -20,11 +20,11 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .geometry_est import backproject, inv_pose, project, sampson_distance, transform
+from ..frontend.matching import match
+from ..geometry_est import backproject, inv_pose, project, sampson_distance, transform
+from ..schema import TrackLinkingConfig
+from ..types import Keyframe
 from .local_ba import ensure_landmarks
-from .matching import match
-from .schema import TrackLinkingConfig
-from .types import Keyframe
 
 
 def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], cfg: TrackLinkingConfig) -> np.ndarray:

@@ -19,8 +19,8 @@ from typing import Optional
 
 import numpy as np
 
-from .backend import PoseGraph
-from .geometry_est import nearest_rotation, scaled_pose
+from ..geometry_est import nearest_rotation, scaled_pose
+from .pose_graph import PoseGraph
 
 
 @dataclass

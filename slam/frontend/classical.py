@@ -11,9 +11,9 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from .geometry_est import sample_map
+from ..geometry_est import sample_map
+from ..types import FrameFeatures, Keyframe
 from .keypoints import contrast_normalise, select_spread, to_gray_u8
-from .types import FrameFeatures, Keyframe
 
 
 class FeatureSource:
@@ -47,7 +47,7 @@ def _learned_depth(predictor, images: list[np.ndarray]) -> tuple[list[np.ndarray
     """Depth (H, W) at the images' size and dense features (n, h, w) at the network's, per image,
     from one batched network call. Depth is upsampled bilinearly when the images are larger than
     the network input (keypoints and the map are then at image resolution); the descriptor map
-    stays coarse, :func:`slam.keypoints.sample_descriptors` samples it in the image's frame."""
+    stays coarse, :func:`slam.frontend.keypoints.sample_descriptors` samples it in the image's frame."""
     import torch
     import torch.nn.functional as F
 

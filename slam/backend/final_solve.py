@@ -12,14 +12,14 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
-from . import backend as be
-from .geometry_est import scaled_pose
-from .global_ba import adjust_all
-from .rotation_factors import rotation_factors
+from ..geometry_est import scaled_pose
+from ..optim.global_ba import adjust_all
+from ..optim.rotation_factors import rotation_factors
+from ..optim.track_linking import link_tracks
+from ..schema import GlobalBAConfig, LocalBAConfig, RotationFactorConfig, TrackLinkingConfig
+from ..tracking import Tracker
+from . import pose_graph as be
 from .run_graph import RunGraph
-from .schema import GlobalBAConfig, LocalBAConfig, RotationFactorConfig, TrackLinkingConfig
-from .track_linking import link_tracks
-from .tracking import Tracker
 
 log = logging.getLogger(__name__)
 

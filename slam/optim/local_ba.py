@@ -16,9 +16,9 @@ from typing import NamedTuple, Optional, Sequence, Union
 import gtsam
 import numpy as np
 
-from .geometry_est import backproject, inv_pose, project, transform
-from .schema import LocalBAConfig
-from .types import Keyframe
+from ..geometry_est import backproject, inv_pose, project, transform
+from ..schema import LocalBAConfig
+from ..types import Keyframe
 
 
 def ensure_landmarks(kf: Keyframe) -> np.ndarray:

@@ -1,0 +1,2 @@
+"""What a run leaves on disk besides trajectories: saved sessions for relocalisation (``session.py``) and the
+fused Open3D map (``mapping.py``)."""
