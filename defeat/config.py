@@ -19,6 +19,10 @@ __all__ = ["ConfigError", "DEFAULTS", "TrainConfig", "diff_sections", "load_conf
 @dataclass(frozen=True)
 class DataConfig:
     sequences: list[str] = field(default_factory=lambda: ["kitti_07"])  # registry names or folders (configs/sequences.yaml)
+    # A monodepth2 split list (DATE/DRIVE FRAME SIDE lines, e.g. eigen_zhou/train_files.txt) over KITTI raw
+    # under the data root, instead of `sequences` (set sequences: []); relative paths: from the working
+    # folder, else from the data root. Frames are read per batch (defeat.data.split_triplets).
+    split: Optional[str] = None
     data_root: Optional[str] = None     # None: --data-root, $DEFEAT_DATA_ROOT, then the registry's default
     size: tuple[int, int] = (96, 320)   # network input (H, W); both divisible by 32
     frame_gap: int = 1                  # k in {-gap, +gap}
@@ -129,6 +133,11 @@ def validate(cfg: dict) -> dict:
     if h % 32 or w % 32:
         raise ConfigError(f"config key 'data.size' must be divisible by 32, got {out['data']['size']}")
     d = out["data"]
+    if d["split"] is not None and (d["sequences"] or d["warmup_steps"]):
+        raise ConfigError("config key 'data.split' trains on the split's frames: set data.sequences: [] "
+                          "(and no data.warmup_steps)")
+    if d["split"] is None and not d["sequences"] and out["train"]["objective"] != "cross_domain":
+        raise ConfigError("config key 'data.sequences' is empty: name the sequences to train on, or a data.split")
     stray = [n for n in d["warmup_sequences"] if n not in d["sequences"]]
     if stray:
         raise ConfigError(f"config key 'data.warmup_sequences' names {stray}, which are not in data.sequences")

@@ -31,6 +31,7 @@ from .checkpoint import (CheckpointError, IncompatibleCheckpoint, check_compatib
                          load_model_state, make_checkpoint, require_resumable, save_atomic)
 from .config import load_config
 from .data.aligned import AlignedPairs
+from .data.split_triplets import SplitTriplets, kitti_raw_root
 from .device import pick_device
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
@@ -38,7 +39,7 @@ from .model import DeFeatModel
 TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "cross_domain")
 
 
-def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
+def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets | None:
     """Open every configured sequence through the registry and cache its triplets (None: the
     cross-domain objective, which uses no triplets)."""
     from .data.registry import open_sequence
@@ -46,6 +47,8 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
     if cfg["train"]["objective"] == "cross_domain":
         return None
     d = cfg["data"]
+    if d["split"] is not None:
+        return split_data(d, data_root or d["data_root"])
     seqs = []
     for name in d["sequences"]:
         seq = open_sequence(name, data_root=data_root or d["data_root"])
@@ -54,6 +57,18 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet | None:
             idx = idx[: d["max_frames"]]
         seqs.append(seq.subset(idx) if len(idx) != len(seq) else seq)
     return TripletSet(seqs, tuple(d["size"]), d["frame_gap"])
+
+
+def split_data(d: dict, data_root: str | None) -> SplitTriplets:
+    """Triplets of the split list ``d["split"]`` over KITTI raw under the data root."""
+    from .data.kitti_raw import read_split
+    from .data.registry import resolve_data_root
+
+    root = resolve_data_root(data_root)
+    path = Path(d["split"])
+    if not path.is_absolute() and not path.is_file() and (root / path).is_file():
+        path = root / path
+    return SplitTriplets(read_split(path), kitti_raw_root(root), tuple(d["size"]), d["frame_gap"])
 
 
 def warmup_pool(cfg: dict, data: TripletSet | None) -> list[int] | None:

@@ -36,6 +36,16 @@ CROPS = {
 }
 
 
+# Named evaluation settings: crop, depth range, median scaling. kitti_eigen is monodepth2's evaluation of the
+# Eigen test split (Garg crop, 80 m); the RobotCar day and night tests of the literature cap at 40 m or 60 m
+# (no crop); 40 m here, --max-depth 60 for the other figure. The DeFeat-Net paper states neither cap.
+PROTOCOLS = {
+    "kitti_eigen": {"crop": "garg", "min_depth": 1e-3, "max_depth": 80.0, "median_scaling": True},
+    "robotcar_day": {"crop": None, "min_depth": 1e-3, "max_depth": 40.0, "median_scaling": True},
+    "robotcar_night": {"crop": None, "min_depth": 1e-3, "max_depth": 40.0, "median_scaling": True},
+}
+
+
 def crop_mask(shape: tuple[int, int], crop: str | None) -> np.ndarray:
     """Boolean `(H, W)` mask of the crop box (all True for None)."""
     h, w = shape
@@ -183,28 +193,47 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--png-scale", type=positive_float, default=256.0, help="PNG value per metre, > 0 (KITTI: 256)")
     p.add_argument("--pred-png-scale", type=positive_float, default=None,
                    help="PNG scale of predictions if different (> 0)")
-    p.add_argument("--crop", choices=("eigen", "garg", "none"), default="eigen")
+    p.add_argument("--protocol", choices=sorted(PROTOCOLS), default=None,
+                   help="a named setting (crop, depth range, median scaling: PROTOCOLS); explicit flags override it")
+    p.add_argument("--crop", choices=("eigen", "garg", "none"), default=None, help="default eigen")
     p.add_argument("--no-median-scaling", action="store_true", help="predictions are metric (stereo, known scale)")
-    p.add_argument("--min-depth", type=nonneg_float, default=1e-3, help="metres, >= 0")
-    p.add_argument("--max-depth", type=positive_float, default=80.0, help="metres, > --min-depth")
+    p.add_argument("--min-depth", type=nonneg_float, default=None, help="metres, >= 0 (default 0.001)")
+    p.add_argument("--max-depth", type=positive_float, default=None, help="metres, > --min-depth (default 80)")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     return guarded(lambda: _main(a))
 
 
+def settings(protocol: str | None, crop: str | None = None, min_depth: float | None = None,
+             max_depth: float | None = None, no_median_scaling: bool = False) -> dict:
+    """compute_depth_metrics' keyword arguments: the protocol's (or the plain defaults), explicit values over them."""
+    out = dict(PROTOCOLS[protocol]) if protocol else {"crop": "eigen", "min_depth": 1e-3, "max_depth": 80.0,
+                                                        "median_scaling": True}
+    if crop is not None:
+        out["crop"] = None if crop == "none" else crop
+    if min_depth is not None:
+        out["min_depth"] = min_depth
+    if max_depth is not None:
+        out["max_depth"] = max_depth
+    if no_median_scaling:
+        out["median_scaling"] = False
+    if out["max_depth"] <= out["min_depth"]:
+        raise ValueError(f"--max-depth {out['max_depth']:g} must be greater than --min-depth {out['min_depth']:g}")
+    return out
+
+
 def _main(a: argparse.Namespace) -> int:
-    if a.max_depth <= a.min_depth:
-        raise ValueError(f"--max-depth {a.max_depth:g} must be greater than --min-depth {a.min_depth:g}")
-    res = evaluate_depth_folders(a.pred, a.gt, a.png_scale, a.pred_png_scale,
-                                 median_scaling=not a.no_median_scaling,
-                                 crop=None if a.crop == "none" else a.crop,
-                                 min_depth=a.min_depth, max_depth=a.max_depth)
+    kw = settings(a.protocol, a.crop, a.min_depth, a.max_depth, a.no_median_scaling)
+    res = evaluate_depth_folders(a.pred, a.gt, a.png_scale, a.pred_png_scale, **kw)
+    res["settings"] = {"protocol": a.protocol, **kw}
     if a.json:
         print(json.dumps(res, indent=2))
     else:
         print(" ".join(f"{k:>9s}" for k in METRICS))
         print(" ".join(f"{res[k]:9.4f}" for k in METRICS))
-        print(f"{res['n_images']} images; scale median {res['scale_median']:.4f}, std {res['scale_std']:.4f}")
+        print(f"{res['n_images']} images; scale median {res['scale_median']:.4f}, std {res['scale_std']:.4f}; "
+              f"crop {kw['crop']}, depth {kw['min_depth']:g}-{kw['max_depth']:g} m"
+              + (f" ({a.protocol})" if a.protocol else ""))
     return 0
 
 

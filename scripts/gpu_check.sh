@@ -48,7 +48,7 @@ python -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is
 
 PAPER=(--set "data.sequences=[$DATA/day,$DATA/night]" --set train.amp=true --set train.log_every=10
        --set train.ckpt_every=100 --set loss.feat_warp_warmup=0)
-if [ -z "${GPU_CHECK_SMALL:-}" ]; then   # the paper's networks and resolution (GPU_CHECK_SMALL=1: the CPU config's)
+if [ -z "${GPU_CHECK_SMALL:-}" ]; then   # the paper's networks at monodepth2's 192x640 (GPU_CHECK_SMALL=1: the CPU config's)
   PAPER+=(--set data.size=[192,640] --set model.width=64 --set model.feat_width=32
           --set model.feat_blocks=[3,16,3,3] --set loss.max_positives=15000)
 fi

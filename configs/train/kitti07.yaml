@@ -2,7 +2,7 @@
 # 96x320 input, ResNet-18 at a quarter of the standard width, a shallow FeatNet.
 # python -m defeat.train --config configs/train/kitti07.yaml --out runs/k07 --data-root ../shared/data
 # On a GPU, try --set model.width=64 --set model.feat_width=32 --set model.feat_blocks=[3,16,3,3]
-#   --set loss.max_positives=15000 --set data.size=[192,640] (the paper's networks and resolution).
+#   --set loss.max_positives=15000 --set data.size=[192,640] (the paper's networks; 192x640 is monodepth2's KITTI resolution, the paper states none).
 seed: 0
 data:
   sequences: [kitti_07]

@@ -63,13 +63,19 @@ class TripletSet:
         for b, i in enumerate(ids):
             s, t = self.index[i]
             trip = self.images[s][[t - self.gap, t, t + self.gap]]
-            K = self.K[s].clone()
-            if flip is not None and bool(flip[b]):
-                trip = trip.flip(-1)
-                K[0, 2] = self.size[1] - 1 - K[0, 2]
+            trip, K = maybe_flip(trip, self.K[s], flip is not None and bool(flip[b]))
             imgs.append(trip)
             Ks.append(K)
         return {"images": torch.stack(imgs), "K": torch.stack(Ks)}
+
+
+def maybe_flip(trip: torch.Tensor, K: torch.Tensor, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(3, 3, h, w) frames and (3, 3) intrinsics, mirrored left-right when ``flip`` (cx moves to w - 1 - cx)."""
+    K = K.clone()
+    if flip:
+        trip = trip.flip(-1)
+        K[0, 2] = trip.shape[-1] - 1 - K[0, 2]
+    return trip, K
 
 
 def step_generator(seed: int, step: int, stream: int = 0) -> torch.Generator:

@@ -135,3 +135,30 @@ def test_bad_depth_input(tmp_path):
         read_depth(tmp_path / "gt" / "a.png")
     with pytest.raises(ValueError, match="no valid ground-truth pixels"):
         compute_depth_metrics(np.ones((4, 4)), np.zeros((4, 4)))
+
+
+@pytest.mark.parametrize("protocol,box_crop,hi", [("kitti_eigen", "garg", 80.0), ("robotcar_night", None, 40.0)])
+def test_protocols_reproduce_hand_computed_metrics(tmp_path, protocol, box_crop, hi):
+    """--protocol sets the crop and the cap (explicit flags still win); the figures are the formulas by hand."""
+    pairs = [_arrays(s, shape=(40, 130)) for s in range(2)]
+    for d in ("pred", "gt"):
+        (tmp_path / d).mkdir()
+    for i, (p, g) in enumerate(pairs):
+        np.save(tmp_path / "pred" / f"{i:06d}.npy", p)
+        np.save(tmp_path / "gt" / f"{i:06d}.npy", g)
+    h, w = pairs[0][1].shape
+    box = None
+    if box_crop:
+        t, b, l, r = CROPS[box_crop]
+        box = (int(t * h), int(b * h), int(l * w), int(r * w))
+    want = [_by_hand(p, g, 1e-3, hi, True, box) for p, g in pairs]
+    out = subprocess.run([sys.executable, "-m", "eval.depth", "--pred", str(tmp_path / "pred"), "--gt",
+                          str(tmp_path / "gt"), "--protocol", protocol, "--json"], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
+        assert got[k] == pytest.approx(np.mean([x[k] for x in want]), rel=1e-9), k
+    assert got["settings"]["max_depth"] == hi and got["settings"]["crop"] == box_crop
+    from eval.depth import settings
+
+    assert settings(protocol, max_depth=60.0)["max_depth"] == 60.0 and settings(protocol, crop="none")["crop"] is None
