@@ -1,6 +1,6 @@
 """The main job on the embedded default: a synthetic day run, then the night run relocalised in it.
 
-    python -m slam.demo [--out runs/slam_demo] [--checkpoint defeat/assets/demo_xdomain.pt] [--max-frames N]
+    python -m slam.demo [--out runs/slam_demo] [--checkpoint defeat/assets/demo_xdomain.pt] [--max-frames N] [--no-rerun]
 
 Renders the synthetic town by day and by night on first use (cached), maps the day run,
 then tracks the night run against the saved day session so that it lands in the day
@@ -42,9 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default=None, help="DeFeat checkpoint (default: the committed demo model)")
     p.add_argument("--max-frames", type=positive_int, default=None, help="frames per run (default: all 300)")
     p.add_argument("--data-root", default=None)
+    p.add_argument("--no-rerun", action="store_true", help="no rerun recordings (day/run.rrd, night/run.rrd)")
     args = p.parse_args(argv)
     out = Path(args.out)
-    common = ["--frontend", "defeat", "--map"]
+    common = ["--frontend", "defeat", "--map"] + (["--rerun"] if _want_recordings(args.no_rerun) else [])
     for flag, value in (("--checkpoint", args.checkpoint), ("--max-frames", args.max_frames),
                         ("--data-root", args.data_root)):
         if value is not None:
@@ -68,7 +69,21 @@ def main(argv: list[str] | None = None) -> int:
           f"plot:       {out / 'night' / 'trajectory.png'}\n"
           f"metrics:    {out / 'night' / 'metrics.json'}\n"
           f"map:        {out / 'night' / 'map.ply'} (day map: {out / 'day' / 'map.ply'})")
+    if (out / "night" / "run.rrd").is_file():
+        print(f"3D view:    python -m slam.view {out / 'night'} (and {out / 'day'})")
     return 0
+
+
+def _want_recordings(refused: bool) -> bool:
+    """The demo records both runs for the viewer when the view extra is installed (a note otherwise)."""
+    if refused:
+        return False
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        print('note: no rerun recordings (pip install -e ".[view]" for python -m slam.view)', flush=True)
+        return False
+    return True
 
 
 if __name__ == "__main__":

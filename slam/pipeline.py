@@ -60,6 +60,7 @@ class RunResult:
     keyframe_reasons: list[str] = field(default_factory=list)  # why each keyframe was made
     final_adjustment: dict = field(default_factory=dict)  # statistics of track linking and the global adjustment
     status: list[str] = field(default_factory=list)  # (N,) per frame: "tracked", "predicted" or "lost" (frame_status)
+    closures: list[tuple[str, int, int]] = field(default_factory=list)  # (kind, keyframe i, keyframe j), loops and cross-session
 
 
 def frame_status(r: TrackResult) -> str:
@@ -296,7 +297,8 @@ class _FrameLoop:
             K=np.asarray(min(tracker.keyframes.values(), key=lambda k: k.kf_id).K),  # global_ba.refine_focal may refine it
             relocalised=self.relocalised, merge_scale=final.merge_scale, frame_seconds=self.frame_seconds,
             keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe],
-            final_adjustment=final.final_adjustment, status=[frame_status(r) for r in tracker.results])
+            final_adjustment=final.final_adjustment, status=[frame_status(r) for r in tracker.results],
+            closures=self.bk.graph.closures() + [("cross_session", c.live_id, c.ref_id) for c in self.bk.cross])
 
 
 class _threads:

@@ -2,11 +2,12 @@
 
     python -m slam.run --sequence NAME [--data-root DIR] [--checkpoint C] [--frontend defeat|orb|sift]
                        [--reference RUN_DIR] [--map] [--out DIR] [--config configs/slam/PRESET.yaml]
-                       [--set key=value ...] [--max-frames N]
+                       [--set key=value ...] [--max-frames N] [--rerun]
 
 Outputs in --out (default runs/slam/<sequence>): trajectory.kitti.txt, trajectory.tum.txt (every
 frame, T_world_cam), keyframes.tum.txt, metrics.json, trajectory.png (with ground truth),
-session.npz/session.json (for a later --reference) and map.ply / map_points.ply with --map.
+session.npz/session.json (for a later --reference), map.ply / map_points.ply with --map and the rerun
+recording run.rrd with --rerun.
 
 Scale: with learned depth the trajectory is in the network's units; the classical front ends
 without a checkpoint run monocular VO whose unit is the length of the first baseline. Metrics
@@ -28,6 +29,7 @@ import argparse
 import json
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -41,7 +43,7 @@ from .schema import FRONTEND_KINDS
 log = logging.getLogger("slam.run")
 GENERATOR = "slam.run"
 OUTPUT_FILES = ("trajectory.kitti.txt", "trajectory.tum.txt", "keyframes.tum.txt", "metrics.json", "trajectory.png",
-                "session.npz", "session.json", "map.ply", "map_points.ply")
+                "session.npz", "session.json", "map.ply", "map_points.ply", "run.rrd")
 EXIT_INVALID = 3  # the run finished but its result is not a trajectory (metrics.json "valid": false)
 
 
@@ -54,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="front end (default: the config's frontend.kind)")
     p.add_argument("--reference", default=None, help="output folder of an earlier run to localise against")
     p.add_argument("--map", action="store_true", help="fuse keyframe depth into map.ply (needs learned depth)")
+    p.add_argument("--rerun", action="store_true",
+                   help="also write a rerun recording, OUT/run.rrd (python -m slam.view OUT opens it; needs the view extra)")
     p.add_argument("--out", default=None, help="output folder (default runs/slam/<sequence>)")
     p.add_argument("--config", default=None, help="YAML preset over the defaults of slam.schema (configs/slam/*.yaml; python -m slam.config prints the resolved config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -118,16 +122,18 @@ def validity(res, min_tracked_fraction: float) -> dict:
 
 
 def write_outputs(out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Optional[str], reference: Optional[str],
-                  make_map: bool, checkpoint_sha256: Optional[str] = None) -> dict:
-    """Write every output file (staged, then renamed into ``out``); returns the metrics dict (also in metrics.json)."""
+                  make_map: bool, checkpoint_sha256: Optional[str] = None, recording: bool = False) -> dict:
+    """Write every output file (staged, then renamed into ``out``); returns the metrics dict (also in metrics.json).
+    ``recording``: also the rerun recording ``run.rrd`` (slam.io.recording)."""
     with staged_dir(out) as tmp:
-        metrics = _write_into(tmp, out, seq, res, cfg, frontend, checkpoint, reference, make_map, checkpoint_sha256)
+        metrics = _write_into(tmp, out, seq, res, cfg, frontend, checkpoint, reference, make_map, checkpoint_sha256,
+                              recording)
         publish_files(tmp, out)
     return metrics
 
 
 def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkpoint: Optional[str],
-                reference: Optional[str], make_map: bool, checkpoint_sha256: Optional[str]) -> dict:
+                reference: Optional[str], make_map: bool, checkpoint_sha256: Optional[str], recording: bool) -> dict:
     """:func:`write_outputs` into the staging folder ``tmp``; paths in metrics.json name ``out``."""
     from eval.trajectory import write_kitti, write_tum
 
@@ -166,6 +172,14 @@ def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkp
     paths["session"] = tmp / ses.JSON
     if make_map:
         paths.update(_write_map(tmp, res, cfg, frontend))
+    if recording:
+        from .io.recording import write_recording
+
+        gt = seq.poses[: len(res.poses)] if seq.poses is not None else None
+        t0 = time.perf_counter()
+        metrics["recording"] = write_recording(tmp / "run.rrd", res, res.closures, gt, name=str(seq.name))
+        metrics["recording"]["seconds"] = time.perf_counter() - t0  # beside the run's own "seconds"
+        paths["recording"] = tmp / "run.rrd"
     metrics["outputs"] = {k: str(out / Path(v).name) for k, v in paths.items()}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, default=_json_default))
     return metrics
@@ -276,10 +290,13 @@ def _main(args) -> int:
     from defeat.data.registry import open_sequence
     from .config import load_config
     from .frontend.build import build_source, default_checkpoint, load_predictor
-    from .io import session as ses
-    from .pipeline import REFERENCE_ID_OFFSET, run_self_calibrated
+    from .pipeline import run_self_calibrated
 
     cfg = load_config(args.config, args.overrides)
+    if args.rerun:  # refused before any work when the viewer extra is missing
+        from .io.recording import import_rerun
+
+        import_rerun()
     frontend = args.frontend or cfg["frontend"]["kind"]
     cfg["frontend"]["kind"] = frontend
     torch.manual_seed(int(cfg["seed"]))
@@ -302,33 +319,42 @@ def _main(args) -> int:
                          "`python -m defeat.train --config configs/train/kitti07.yaml` and pass --checkpoint PATH, "
                          "or run a classical front end with --frontend orb|sift")
     source = build_source(frontend, cfg["frontend"], predictor)
-    reference = None
-    if args.reference:
-        expect = {"frontend": frontend, "descriptor_kind": source.kind}
-        if frontend == "defeat":  # learned descriptors: only comparable with the same weights
-            expect["checkpoint_sha256"] = digest
-        kfs, poses, _meta = ses.load_run(Path(args.reference), expect=expect, id_offset=REFERENCE_ID_OFFSET)
-        reference = (kfs, poses)
+    reference = _load_reference(args.reference, frontend, source.kind, digest) if args.reference else None
     res = run_self_calibrated(seq, cfg, source, predictor, reference, args.max_frames, progress=not args.quiet)
     metrics = write_outputs(out, seq, res, cfg, frontend, checkpoint if predictor is not None else None,
-                            args.reference, args.map, checkpoint_sha256=digest)
+                            args.reference, args.map, checkpoint_sha256=digest, recording=args.rerun)
+    _print_summary(seq.name, frontend, metrics)
+    if not metrics["valid"]:
+        print(f"INVALID RUN: {metrics['invalid_reason']} (metrics.json \"valid\": false; "
+              f"the outputs are written for inspection, not as a result)", file=sys.stderr)
+        return EXIT_INVALID
+    return 0
+
+
+def _load_reference(folder: str, frontend: str, kind: str, digest: Optional[str]):
+    """(keyframes, poses) of the saved run ``folder``, refused unless made by the same front end (and weights)."""
+    from .io import session as ses
+    from .pipeline import REFERENCE_ID_OFFSET
+
+    expect = {"frontend": frontend, "descriptor_kind": kind}
+    if frontend == "defeat":  # learned descriptors: only comparable with the same weights
+        expect["checkpoint_sha256"] = digest
+    kfs, poses, _meta = ses.load_run(Path(folder), expect=expect, id_offset=REFERENCE_ID_OFFSET)
+    return kfs, poses
+
+
+def _print_summary(name: str, frontend: str, metrics: dict) -> None:
     st = metrics["frame_status"]
-    line = (f"{seq.name} [{frontend}]: {metrics['frames']} frames ({st['tracked']} tracked, {st['predicted']} "
-            f"predicted, {st['lost']} lost), {metrics['keyframes']} keyframes, "
-            f"{metrics['fps']:.1f} fps, {metrics['tracking_failures']} tracking failures, "
-            f"{metrics['loop_closures']} loop / {metrics['cross_session_closures']} cross-session closures")
-    print(line)
+    print(f"{name} [{frontend}]: {metrics['frames']} frames ({st['tracked']} tracked, {st['predicted']} "
+          f"predicted, {st['lost']} lost), {metrics['keyframes']} keyframes, "
+          f"{metrics['fps']:.1f} fps, {metrics['tracking_failures']} tracking failures, "
+          f"{metrics['loop_closures']} loop / {metrics['cross_session_closures']} cross-session closures")
     if metrics.get("ate_sim3") is not None:
         print(f"{'' if metrics['valid'] else '(invalid run) '}ATE (Sim3) {metrics['ate_sim3']:.3f} m, ATE (SE3) {metrics['ate_se3']:.3f} m, "
               f"front end only (Sim3) {metrics['ate_sim3_frontend_only']:.3f} m, "
               f"after the pose graph (Sim3) {metrics['ate_sim3_pose_graph']:.3f} m")
     for k, v in metrics["outputs"].items():
         print(f"  {k:18s} {v}")
-    if not metrics["valid"]:
-        print(f"INVALID RUN: {metrics['invalid_reason']} (metrics.json \"valid\": false; "
-              f"the outputs are written for inspection, not as a result)", file=sys.stderr)
-        return EXIT_INVALID
-    return 0
 
 
 if __name__ == "__main__":

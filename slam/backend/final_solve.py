@@ -18,7 +18,7 @@ from ..optim.rotation_factors import rotation_factors
 from ..optim.track_linking import link_tracks
 from ..schema import GlobalBAConfig, LocalBAConfig, RotationFactorConfig, TrackLinkingConfig
 from ..tracking import Tracker
-from . import pose_graph as be
+from . import frame_poses as fp
 from .run_graph import RunGraph
 
 log = logging.getLogger(__name__)
@@ -43,15 +43,15 @@ def solve_run(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray) -> Final
     after, merge_scale = merge_reference(tracker, bk, cfg, after)
     s = 1.0 if merge_scale is None else merge_scale
     frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
-    graph_poses = np.stack(be.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
+    graph_poses = np.stack(fp.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
     live_after, final_stats = global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
     if cfg["backend"]["rescale_non_keyframes"]:  # the segment factors already hold the merge's scale
         tracked = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
         segments = {k: kf.segment for k, kf in tracker.keyframes.items()}
-        scales = be.segment_scales(before, live_after, segments)
-        poses = np.stack(be.interpolate_non_keyframes(before, live_after, tracked, scales))
+        scales = fp.segment_scales(before, live_after, segments)
+        poses = np.stack(fp.interpolate_non_keyframes(before, live_after, tracked, scales))
     else:
-        poses = np.stack(be.interpolate_non_keyframes(before, live_after, frame_to_kf))
+        poses = np.stack(fp.interpolate_non_keyframes(before, live_after, frame_to_kf))
     return FinalPoses(poses, graph_poses, live_after, merge_scale, final_stats)
 
 

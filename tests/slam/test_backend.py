@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.backend.pose_graph import PoseGraph, interpolate_non_keyframes, noise_from_inliers, segment_scales
+from slam.backend.frame_poses import interpolate_non_keyframes, segment_scales
+from slam.backend.pose_graph import PoseGraph, noise_from_inliers
 
 ODO_SIGMAS = np.array([0.01, 0.01, 0.01, 0.05, 0.05, 0.05])
 LOOP_SIGMAS = ODO_SIGMAS

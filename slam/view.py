@@ -1,0 +1,79 @@
+"""Open a run's rerun recording: ``python -m slam.view RUN_DIR [--no-spawn]``.
+
+``RUN_DIR`` is a ``slam.run`` output folder. With ``run.rrd`` there (``slam.run --rerun``, the demo's runs)
+the viewer opens it; otherwise a recording is first built from the folder's files (the trajectory, the
+keyframes and, after ``--map``, ``map_points.ply``) and saved as ``RUN_DIR/run.rrd``. ``--no-spawn`` only
+writes or names the recording (for a machine without a display: copy it and run ``rerun run.rrd``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from common.cli import UsageError, atomic_write, existing_dir, guarded
+
+RECORDING = "run.rrd"
+
+
+def recording_from_folder(run_dir: Path, path: Path) -> dict[str, int]:
+    """A recording of a run folder's saved outputs (no images: those live only in a run's memory)."""
+    from eval.trajectory import read_tum
+
+    from .io.recording import import_rerun
+
+    rr = import_rerun()
+    files = {n: run_dir / n for n in ("trajectory.tum.txt", "keyframes.tum.txt", "metrics.json")}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        raise UsageError(f"{run_dir} is not a slam.run output folder: {', '.join(missing)} missing")
+    stamps, poses = read_tum(files["trajectory.tum.txt"])
+    _, kf_poses = read_tum(files["keyframes.tum.txt"])
+    name = str(json.loads(files["metrics.json"].read_text()).get("sequence", run_dir.name))
+    rec = rr.RecordingStream("defeat_slam", recording_id=name)
+    rec.save(str(path))
+    rec.log("world/trajectory", rr.LineStrips3D([poses[:, :3, 3]], colors=[[40, 120, 255]]), static=True)
+    rec.log("world/keyframes", rr.Points3D(kf_poses[:, :3, 3], radii=0.2, colors=[[255, 160, 0]]), static=True)
+    counts = {"frames": len(poses), "keyframes": len(kf_poses), "map_points": 0}
+    ply = run_dir / "map_points.ply"
+    if ply.is_file():
+        import open3d as o3d
+
+        pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+        rec.log("world/map", rr.Points3D(pts, radii=0.05), static=True)
+        counts["map_points"] = len(pts)
+    for i, (t, T) in enumerate(zip(stamps, poses)):
+        rec.set_time("frame", sequence=i)
+        rec.set_time("time", duration=float(t))
+        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+    rec.flush()
+    return counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m slam.view", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir", type=existing_dir, help="a slam.run output folder")
+    p.add_argument("--no-spawn", action="store_true", help="write or name the recording, do not open the viewer")
+    a = p.parse_args(argv)
+    return guarded(lambda: _main(a.run_dir, a.no_spawn))
+
+
+def _main(run_dir: Path, no_spawn: bool) -> int:
+    path = run_dir / RECORDING
+    if not path.is_file():
+        counts: dict = {}
+        atomic_write(path, lambda tmp: counts.update(recording_from_folder(run_dir, tmp)))
+        print(f"wrote {path} ({counts['frames']} frames, {counts['keyframes']} keyframes, "
+              f"{counts['map_points']} map points)")
+    if no_spawn:
+        print(path)
+        return 0
+    return subprocess.call([sys.executable, "-m", "rerun", str(path)])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
