@@ -8,13 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rerun.chunk import RrdReader  # the view extra: scripts/setup.sh installs it with the test extra
 
 from defeat.data.kitti_odometry import read_kitti_odometry
 from eval.trajectory import read_tum
 from slam.run import main
-
-rerun = pytest.importorskip("rerun", reason="the view extra (rerun-sdk) is part of the test setup (scripts/setup.sh)")
-from rerun.chunk import RrdReader  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 FAST = ["--frontend", "orb", "--quiet", "--set", "frontend.max_width=613", "--set", "frontend.classical.n_features=1000",
