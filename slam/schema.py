@@ -148,8 +148,6 @@ class GlobalBAConfig:
     held_at: float = 0.0           # ... from this far into the run (fraction of the keyframes; 0: the first)
     min_shared: int = 20           # keyframe pairs observing this many common tracks drop their pose-graph edge
     max_keyframes: int = 400       # longer runs keep the pose-graph result (cost grows with the track count)
-    # --reference: also after the session merge (the adjustment undid the merge's bend; slam.pipeline)
-    after_merge: bool = False
     refine_focal: bool = False     # also estimate the focal length (self-calibration); keyframes get the new K
     focal_passes: int = 1          # with refine_focal: whole runs, each from the last one's focal
 

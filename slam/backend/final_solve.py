@@ -60,7 +60,7 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
     """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``.
 
     Returns the live keyframe poses (the pose-graph ones if the adjustment is off, fails, or follows a
-    session merge without ``global_ba.after_merge``) and the statistics ``{"track_linking": ...,
+    session merge) and the statistics ``{"track_linking": ...,
     "global_ba": ...}`` (None where a stage did not run).
 
     Why not after a merge: the merge bends the live run onto its closures with loosened tracking
@@ -72,8 +72,8 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
     for kf in live:
         kf.T_world_cam = after[kf.kf_id]
     gba = GlobalBAConfig(**cfg["global_ba"])
-    if merged and not gba.after_merge:  # as if the stage were off: no linking, no adjustment
-        log.info("global bundle adjustment skipped after the session merge (global_ba.after_merge)")
+    if merged:  # as if the stage were off: no linking, no adjustment
+        log.info("global bundle adjustment skipped after the session merge")
         gba = replace(gba, enabled=False)
     anchors = {k: after[k] for k in bk.graph.fixed_ids if k not in tracker.keyframes}
     link = TrackLinkingConfig(**cfg["track_linking"])

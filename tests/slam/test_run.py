@@ -126,7 +126,7 @@ def test_reference_round_trip(orb_run, tmp_path):
     assert m["reference"] == str(orb_run) and m["relocalised"]
     assert m["cross_session_closures"] >= 1
     assert m["merge_scale"] == pytest.approx(1.0, abs=0.2)  # the same frames: the same unit of length
-    # merged: the final adjustment is skipped (global_ba.after_merge), the pose-graph result is final
+    # merged: the final adjustment is skipped, the pose-graph result is final
     assert m["final_adjustment"]["global_ba"] is None and m["ate_sim3"] == pytest.approx(m["ate_sim3_pose_graph"])
     assert (tmp_path / "session.npz").is_file() and len((tmp_path / "trajectory.tum.txt").read_text().splitlines()) == 8
     # localised in the reference's world frame: the first pose is the reference's first pose
