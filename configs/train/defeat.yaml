@@ -29,9 +29,9 @@ loss:
   contrastive_weight: 0.25
   # Features must describe appearance before their warp error may steer depth and pose.
   feat_warp_warmup: 1500
-  # Four times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
+  # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
-  known_warp_weight: 1.0
+  known_warp_weight: 2.0
   compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
 train:
   batch_size: 4
