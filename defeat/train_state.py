@@ -3,6 +3,12 @@
     python -m defeat.train_state pack --run runs/defeat --out train_state/defeat.pt
     python -m defeat.train_state unpack --state train_state/defeat.pt --run runs/defeat
     python -m defeat.train --config configs/train/defeat.yaml --out runs/defeat --resume
+    python -m defeat.train_state ablate --checkpoint runs/defeat/checkpoints/step_0001400.pt --run runs/defeat_nofeat
+
+``ablate`` branches the "no feat" ablation off the full model: the same checkpoint without FeatNet (its
+weights and Adam moments), ``model.use_features`` false. Until ``loss.feat_warp_warmup`` no feature term
+reaches DispNet or PoseNet, so a branch taken before it has trained them exactly as a no-feat run would
+(up to the order of random draws), and the two then differ only in the feature terms.
 
 A training checkpoint is three copies of the weights (the weights and Adam's two moments) in
 float32. The packed state keeps the weights, BatchNorm statistics, schedule and step exactly and
@@ -65,6 +71,48 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
     return {"step": ck["step"], "restored": True}
 
 
+FEAT = "nets.feat."
+
+
+def without_features(ck: dict) -> dict:
+    """The training checkpoint ``ck`` of the full model as one of the same model without FeatNet."""
+    from .model import DeFeatModel
+
+    cfg = ck["config"]
+    if not cfg["model"]["use_features"]:
+        raise CheckpointError("the checkpoint has no FeatNet already (model.use_features: false)")
+    if ck["step"] > cfg["loss"]["feat_warp_warmup"]:
+        raise CheckpointError(f"step {ck['step']} is past loss.feat_warp_warmup ({cfg['loss']['feat_warp_warmup']}): "
+                              "the feature-warp loss has already trained DispNet and PoseNet; branch from an earlier one")
+    names = [n for n, p in DeFeatModel(cfg).named_parameters() if p.requires_grad]  # the optimiser's order
+    keep = [i for i, n in enumerate(names) if not n.startswith(FEAT)]
+    opt = ck["optimizer"]
+    if len(opt["param_groups"]) != 1 or len(opt["param_groups"][0]["params"]) != len(names):
+        raise CheckpointError("the optimiser state does not match the model's parameters")
+    state = {new: opt["state"][old] for new, old in enumerate(keep) if old in opt["state"]}
+    groups = [{**opt["param_groups"][0], "params": list(range(len(keep)))}]
+    model = {k: v for k, v in ck["model"].items() if not k.startswith(FEAT)}
+    config = {**cfg, "model": {**cfg["model"], "use_features": False}}
+    return {**ck, "config": config, "model": model, "optimizer": {"state": state, "param_groups": groups}}
+
+
+def ablate(checkpoint: Path, run: Path) -> dict:
+    """Start the no-feat run folder ``run`` from the full model's training ``checkpoint``."""
+    last = run / "checkpoints" / "last.pt"
+    if last.exists():
+        raise CheckpointError(f"{last} exists: ablate starts a new run folder")
+    ck = without_features(load_checkpoint(checkpoint))
+    last.parent.mkdir(parents=True, exist_ok=True)
+    save_atomic(ck, last)
+    src = checkpoint.parent.parent / "metrics.jsonl"
+    if src.is_file():  # the shared history up to the branch
+        import json
+
+        lines = [x for x in src.read_text().splitlines() if x.strip() and json.loads(x).get("step", 0) <= ck["step"]]
+        (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    return {"step": ck["step"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m defeat.train_state", description=__doc__.split("\n")[1])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -75,11 +123,18 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--state", required=True)
     b.add_argument("--run", required=True)
     b.add_argument("--force", action="store_true", help="overwrite a run folder that is further along")
+    c = sub.add_parser("ablate", help="full-model training checkpoint -> no-feat run folder branched from it")
+    c.add_argument("--checkpoint", required=True)
+    c.add_argument("--run", required=True)
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
             info = pack(Path(args.run), Path(args.out))
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
+        elif args.cmd == "ablate":
+            info = ablate(Path(args.checkpoint), Path(args.run))
+            print(f"{args.run}: the no-feat branch at step {info['step']}; continue with defeat.train --resume "
+                  "--set model.use_features=false")
         else:
             info = unpack(Path(args.state), Path(args.run), args.force)
             verb = "restored" if info["restored"] else "kept (it is as far or further along)"

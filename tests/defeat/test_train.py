@@ -218,3 +218,33 @@ def test_sigterm_saves_the_step_it_reached(tmp_path, data_root):
     steps = len(log.read_text().splitlines())
     assert 2 <= steps < 500 and "stopped by signal" in err
     assert _state(out / "checkpoints" / "last.pt")["step"] == steps
+
+
+def test_no_feat_ablation_branches_off_the_full_run(straight_run, tmp_path, data_root, capsys):
+    """ablate: the full model's checkpoint without FeatNet resumes as the no-feat run; DispNet, PoseNet and
+    their Adam moments carry over exactly; refused once the feature-warp loss has trained them."""
+    from defeat.model import DeFeatModel
+    from defeat.train_state import main as state_main
+
+    full = tmp_path / "full"
+    assert main(_args(full, data_root, 2, "loss.feat_warp_warmup=10")) == 0
+    branch = tmp_path / "nofeat"
+    src = full / "checkpoints" / "last.pt"
+    assert state_main(["ablate", "--checkpoint", str(src), "--run", str(branch)]) == 0
+    a, b = _state(src), _state(branch / "checkpoints" / "last.pt")
+    assert b["config"]["model"]["use_features"] is False and b["step"] == 2
+    assert not any(k.startswith("nets.feat.") for k in b["model"]) and any(k.startswith("nets.feat.") for k in a["model"])
+    for k, v in b["model"].items():
+        assert torch.equal(v, a["model"][k]), k
+    names_a = [n for n, p in DeFeatModel(a["config"]).named_parameters()]
+    names_b = [n for n, p in DeFeatModel(b["config"]).named_parameters()]
+    for j, name in enumerate(names_b):  # each kept parameter has its own moments, under its new index
+        i = names_a.index(name)
+        assert torch.equal(b["optimizer"]["state"][j]["exp_avg_sq"], a["optimizer"]["state"][i]["exp_avg_sq"]), name
+    assert main(_args(branch, data_root, 4, "loss.feat_warp_warmup=10", "model.use_features=false") + ["--resume"]) == 0
+    rows = [json.loads(x) for x in (branch / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and rows[-1]["contrastive"] == 0.0
+    # past the warm-up (kitti07.yaml: none) the branch would not be a clean ablation
+    assert state_main(["ablate", "--checkpoint", str(straight_run / "checkpoints" / "last.pt"),
+                       "--run", str(tmp_path / "late")]) == 2
+    assert "feat_warp_warmup" in capsys.readouterr().err
