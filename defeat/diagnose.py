@@ -25,8 +25,10 @@ Writes FILE.json with:
   cosine near 0;
 - the checkpoint, its config and the package version.
 
-`eval.feature_diagnostics` holds the bench's reference implementation of the two scores; this
-module computes them again because ``defeat`` never imports ``eval``.
+A checkpoint without FeatNet (the no-feat ablation) gets the depth and pose scores only (``features``: false).
+`eval.feature_diagnostics` holds the bench's reference implementation of the two feature scores; this module
+computes them on torch tensors pooled over the pairs, and the tests hold the two equal; depth is scored with
+``eval.depth``'s protocol.
 """
 from __future__ import annotations
 
@@ -242,6 +244,9 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     ts = choose_frames(len(seq), n_frames).tolist()
     idx = sorted(set(ts) | {t + 1 for t in ts})
     pos = {i: k for k, i in enumerate(idx)}
+    if not pred.has_features:  # the no-feat ablation: depth and pose only
+        images, depths = load_frames(seq, idx, pred.trained_size)
+        return {"frames": ts, "pairs": len(ts), "features": False, **_geometry(pred, images, depths, seq, ts, pos)}
     images, depths = load_frames(seq, idx, size)
     feats = _features(pred, images)
     K = torch.from_numpy(scale_intrinsics(seq.K, seq.size, size))
@@ -254,13 +259,7 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     # Depth and pose are scored at the trained size: a --size for FeatNet may be too small for DispNet.
     same = tuple(size) == tuple(pred.trained_size)
     g_images, g_depths = (images, depths) if same else load_frames(seq, idx, pred.trained_size)
-    run_size = pred.input_size
-    pred.set_input_size(None)
-    try:
-        geometry = geometry_scores(pred, g_images, g_depths, [(pos[t], pos[t + 1]) for t in ts],
-                                   [np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t] for t in ts])
-    finally:
-        pred.set_input_size(run_size)
+    geometry = _geometry(pred, g_images, g_depths, seq, ts, pos)
     total = {k: sum(s[k] for s in sums) for k in sums[0]}
     f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
     p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
@@ -272,6 +271,18 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
             "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
             "warp_pixels": total["pixels"], "frames": ts, "pairs": len(ts), "size": list(size),
             "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha, **geometry}
+
+
+def _geometry(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, seq: Sequence, ts: list[int],
+              pos: dict[int, int]) -> dict:
+    """:func:`geometry_scores` of the pairs (t, t + 1), the networks at their trained size."""
+    run_size = pred.input_size
+    pred.set_input_size(None)
+    try:
+        return geometry_scores(pred, images, depths, [(pos[t], pos[t + 1]) for t in ts],
+                               [np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t] for t in ts])
+    finally:
+        pred.set_input_size(run_size)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -289,8 +300,6 @@ def _sha256(path: Path) -> str:
 def run(args: argparse.Namespace) -> dict:
     """Load, diagnose and write ``args.out``; returns the record."""
     pred = DeFeatPredictor.from_checkpoint(args.checkpoint, args.device)
-    if not pred.has_features:
-        raise CheckpointError(f"{args.checkpoint}: the checkpoint has no FeatNet (model.use_features: false)")
     size = tuple(args.size or pred.trained_size)
     pred.set_input_size(size)
     seq = open_sequence(args.sequence, args.data_root)
@@ -324,12 +333,15 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ConfigError, DatasetError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    geometry = (f"depth Spearman {r['depth_spearman']:.3f}, abs_rel {r['depth_abs_rel']:.3f}; PoseNet translation "
+                f"cosine {r['pose_translation_cos']:.3f}; wrote {args.out}")
+    if r.get("features") is False:
+        print(f"{r['sequence']} ({r['pairs']} pairs, no FeatNet): {geometry}")
+        return 0
     tmr = "n/a" if r["true_match_rate"] is None else f"{r['true_match_rate']:.3f}"
     print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
           f"{r['positional_share']:.3f}, true match beats same pixel {tmr} of {r['true_match_points']}, "
-          f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); depth Spearman "
-          f"{r['depth_spearman']:.3f}, abs_rel {r['depth_abs_rel']:.3f}; PoseNet translation cosine "
-          f"{r['pose_translation_cos']:.3f}; wrote {args.out}")
+          f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); {geometry}")
     return 0
 
 

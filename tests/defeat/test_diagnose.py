@@ -145,3 +145,20 @@ def test_depth_scores_clip_like_the_bench():
     p = pred.ravel()[:5] * np.median(gt.ravel()[:5]) / np.median(pred.ravel()[:5])
     want = np.mean(np.abs(np.minimum(p, 80.0) - gt.ravel()[:5]) / gt.ravel()[:5])
     assert depth_scores(pred, gt)[1] == pytest.approx(want, rel=1e-12)
+
+
+def test_no_feat_checkpoint_scores_depth_and_pose(world, checkpoint, tmp_path, capsys):
+    """The ablation has no FeatNet: depth and pose only, the same figures as the full model's networks give."""
+    cfg = validate({**CFG, "model": {**CFG["model"], "use_features": False}})
+    full = torch.load(checkpoint, weights_only=True)
+    nofeat = save_atomic(make_checkpoint(cfg, 0, {k: v for k, v in full["model"].items() if not k.startswith("nets.feat.")}),
+                         tmp_path / "nofeat.pt")
+    outs = {}
+    for name, ck in (("full", checkpoint), ("nofeat", nofeat)):
+        outs[name] = tmp_path / f"{name}.json"
+        assert dg.main(["--checkpoint", str(ck), "--sequence", str(world.root), "--frames", "2",
+                        "--out", str(outs[name])]) == 0
+    a, b = (json.loads(outs[k].read_text()) for k in ("full", "nofeat"))
+    assert b["features"] is False and "positional_share" not in b and "no FeatNet" in capsys.readouterr().out
+    for k in ("depth_spearman", "depth_abs_rel", "pose_translation_cos"):
+        assert b[k] == pytest.approx(a[k], rel=1e-6), k   # the same DispNet and PoseNet weights
