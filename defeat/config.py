@@ -67,6 +67,7 @@ class LossConfig:
     min_reprojection: bool = True
     num_scales: int = 4
     feat_warp_warmup: int = 0           # steps before the feature-warp loss trains depth and pose
+    feat_warp_trains_features: bool = True  # False: L_F's gradient reaches DispNet and PoseNet, not FeatNet
     # Known-warp positives (defeat.losses.known_warp): contrastive loss between each target frame
     # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
     known_warp_weight: float = 0.0

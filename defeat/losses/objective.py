@@ -184,7 +184,10 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     zero = out["photo"].new_zeros(())
     out["feat_warp"], out["contrastive"] = zero, zero
     if cfg.use_features:
-        ferrs = _support_errors(feats[0], feats, corr0, cfg.alpha, cfg.compile)
+        # feat_warp_trains_features False: L_F steers depth and pose only; the descriptors it compares are
+        # shaped by the contrastive terms alone (through L_F they drift towards smooth, positional codes)
+        fw = feats if cfg.feat_warp_trains_features else {k: f.detach() for k, f in feats.items()}
+        ferrs = _support_errors(fw[0], fw, corr0, cfg.alpha, cfg.compile)
         ferr = _select(ferrs, index0)
         out["feat_warp"] = (ferr * mask0).sum() / ferr.numel()
         out["contrastive"] = _contrastive(feats, corr0, index0, mask0, cfg, generator)

@@ -135,3 +135,20 @@ def test_perfect_geometry_gives_near_zero_photometric_loss():
     out = defeat_objective(images, disps, poses, K, feats, LossConfig(local_radius=(3.0, 10.0), global_min_dist=10.0),
                            torch.Generator().manual_seed(0))
     assert out["feat_warp"] < 5e-3  # measured 6.5e-4
+
+
+def test_feature_warp_can_leave_the_descriptors_to_the_contrastive_terms():
+    """feat_warp_trains_features=False: L_F's gradient reaches depth and pose exactly as before, the
+    descriptors get none of it (the contrastive term still trains them)."""
+    grads = {}
+    for trains in (True, False):
+        images, disps, aa, tr, K, feats = _random_batch(seed=3)
+        cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, feat_warp_trains_features=trains,
+                         contrastive_weight=0.0, photo_weight=0.0, smooth_weight=0.0)
+        out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0))
+        out["loss"].backward()
+        grads[trains] = (disps[0].grad.clone(), tr.grad.clone(), [feats[k].grad for k in KEYS])
+    torch.testing.assert_close(grads[True][0], grads[False][0])
+    torch.testing.assert_close(grads[True][1], grads[False][1])
+    assert all(g is not None and g.abs().sum() > 0 for g in grads[True][2])
+    assert all(g is None or g.abs().sum() == 0 for g in grads[False][2])
