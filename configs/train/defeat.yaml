@@ -29,6 +29,9 @@ loss:
   contrastive_weight: 0.25
   # Features must describe appearance before their warp error may steer depth and pose.
   feat_warp_warmup: 1500
+  # L_F steers depth and pose; the descriptors are left to the contrastive terms (through L_F they drift
+  # towards smooth, positional codes; docs/experiments.md, "first ablation reading"). Not the official code's.
+  feat_warp_trains_features: false
   # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
   known_warp_weight: 2.0
