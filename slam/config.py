@@ -16,11 +16,11 @@ from typing import Any, Callable, Iterable
 import yaml
 
 from common.cli import guarded
-from common.config import ConfigError, build, load
+from common.config import ConfigError, load
 
 from .schema import FRONTEND_KINDS, SlamConfig
 
-__all__ = ["BOUNDS", "ConfigError", "FRONTEND_KINDS", "SlamConfig", "check_ranges", "load_config", "typed"]
+__all__ = ["BOUNDS", "ConfigError", "FRONTEND_KINDS", "SlamConfig", "check_ranges", "load_config"]
 
 Check = tuple[Callable[[Any], bool], str]
 def _num(test: Callable[[float], bool], text: str) -> Check:
@@ -176,11 +176,6 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         or the value of the wrong type or outside its range (:data:`BOUNDS`).
     """
     return check_ranges(load(SlamConfig, path, overrides))
-
-
-def typed(cfg: dict) -> SlamConfig:
-    """The :class:`SlamConfig` of a resolved config (each stage takes its section from it)."""
-    return build(SlamConfig, cfg)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,11 +8,11 @@ This module imports nothing heavy, so a config is checked before torch, gtsam or
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Optional
+from typing import Literal, Optional, get_args
 
 # The front ends slam.frontend.build.build_source can build.
-FRONTEND_KINDS = ("defeat", "orb", "sift", "xfeat")
 FrontendKind = Literal["defeat", "orb", "sift", "xfeat"]
+FRONTEND_KINDS: tuple[str, ...] = get_args(FrontendKind)
 Sigmas = tuple[float, float, float, float, float, float]   # rotation (rad) x3, translation (m) x3
 
 

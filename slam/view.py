@@ -24,7 +24,7 @@ def recording_from_folder(run_dir: Path, path: Path) -> dict[str, int]:
     """A recording of a run folder's saved outputs (no images: those live only in a run's memory)."""
     from eval.trajectory import read_tum
 
-    from .io.recording import import_rerun
+    from .io.recording import import_rerun, log_camera, log_path_and_keyframes
 
     rr = import_rerun()
     files = {n: run_dir / n for n in ("trajectory.tum.txt", "keyframes.tum.txt", "metrics.json")}
@@ -36,8 +36,7 @@ def recording_from_folder(run_dir: Path, path: Path) -> dict[str, int]:
     name = str(json.loads(files["metrics.json"].read_text()).get("sequence", run_dir.name))
     rec = rr.RecordingStream("defeat_slam", recording_id=name)
     rec.save(str(path))
-    rec.log("world/trajectory", rr.LineStrips3D([poses[:, :3, 3]], colors=[[40, 120, 255]]), static=True)
-    rec.log("world/keyframes", rr.Points3D(kf_poses[:, :3, 3], radii=0.2, colors=[[255, 160, 0]]), static=True)
+    log_path_and_keyframes(rr, rec, poses[:, :3, 3], kf_poses[:, :3, 3])
     counts = {"frames": len(poses), "keyframes": len(kf_poses), "map_points": 0}
     ply = run_dir / "map_points.ply"
     if ply.is_file():
@@ -47,9 +46,7 @@ def recording_from_folder(run_dir: Path, path: Path) -> dict[str, int]:
         rec.log("world/map", rr.Points3D(pts, radii=0.05), static=True)
         counts["map_points"] = len(pts)
     for i, (t, T) in enumerate(zip(stamps, poses)):
-        rec.set_time("frame", sequence=i)
-        rec.set_time("time", duration=float(t))
-        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        log_camera(rr, rec, i, t, T)
     rec.flush()
     return counts
 

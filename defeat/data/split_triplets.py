@@ -49,12 +49,12 @@ class SplitTriplets:
         self.index: list[tuple[int, int]] = []   # (sequence, position of the target frame in it)
         self._frames: list[tuple[int, int, int]] = []  # positions of (t-k, t, t+k) in their sequence
         self.skipped = 0
-        by_drive: dict[tuple[str, int], list[int]] = defaultdict(list)
+        by_drive: dict[tuple[str, int], list[SplitEntry]] = defaultdict(list)
         for e in entries:
-            by_drive[(e.folder, e.camera)].append(e.frame)
-        for (folder, camera), frames in sorted(by_drive.items()):
-            date, drive = folder.split("/", 1) if "/" in folder else (folder, folder)
-            seq = read_kitti_raw(root, date, drive, camera)
+            by_drive[(e.folder, e.camera)].append(e)
+        for (folder, camera), group in sorted(by_drive.items()):
+            frames = [e.frame for e in group]
+            seq = read_kitti_raw(root, group[0].date, folder.rsplit("/", 1)[-1], camera)
             pos = {int(f): i for i, f in enumerate(seq.meta["frame_ids"])}
             s = len(self.sequences)
             for f in frames:

@@ -34,8 +34,9 @@ def import_rerun():
 
 
 def ground_truth_alignment(est: np.ndarray, gt: Optional[np.ndarray]):
-    """The Sim(3) (eval.trajectory.align.Sim3) mapping the estimate onto the ground truth, or None."""
-    from eval.trajectory.align import umeyama
+    """The Sim(3) (eval.trajectory.align.Sim3) mapping the estimate onto the ground truth, as the ATE fits
+    it (over the frames where both are finite), or None."""
+    from eval.trajectory import align_poses
 
     if gt is None:
         return None
@@ -43,9 +44,24 @@ def ground_truth_alignment(est: np.ndarray, gt: Optional[np.ndarray]):
     if ok.sum() < 3:
         return None
     try:
-        return umeyama(est[ok, :3, 3], gt[: len(est)][ok, :3, 3], with_scale=True)
+        return align_poses(gt[: len(est)][ok], est[ok], "sim3")[1]
     except ValueError:  # a degenerate (straight, too short) path
         return None
+
+
+def log_path_and_keyframes(rr, rec, centres: np.ndarray, kf_centres: np.ndarray) -> None:
+    """Static ``world/trajectory`` (N, 3) and ``world/keyframes`` (K, 3)."""
+    rec.log("world/trajectory", rr.LineStrips3D([centres], colors=[[40, 120, 255]]), static=True)
+    rec.log("world/keyframes", rr.Points3D(np.asarray(kf_centres).reshape(-1, 3), radii=0.2, colors=[[255, 160, 0]]),
+            static=True)
+
+
+def log_camera(rr, rec, i: int, t: float, T: np.ndarray) -> None:
+    """``world/camera`` at frame ``i``, time ``t`` (s): the pose ``T`` (4, 4) when finite."""
+    rec.set_time("frame", sequence=i)
+    rec.set_time("time", duration=float(t))
+    if np.isfinite(T).all():
+        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
 
 
 def _points(sim, p: np.ndarray) -> np.ndarray:
@@ -88,13 +104,11 @@ def write_recording(path: str | Path, res, closures: list[tuple[str, int, int]],
 
 def _log_static(rr, rec, poses, kf_T, res, closures, gt) -> dict[str, int]:
     centres = poses[np.isfinite(poses).all(axis=(1, 2)), :3, 3]
-    rec.log("world/trajectory", rr.LineStrips3D([centres], colors=[[40, 120, 255]]), static=True)
+    log_path_and_keyframes(rr, rec, centres, np.array([T[:3, 3] for T in kf_T.values()]))
     counts = {"frames": len(poses), "keyframes": len(kf_T)}
     if gt is not None:
         rec.log("world/ground_truth", rr.LineStrips3D([gt[: len(poses), :3, 3]], colors=[[120, 120, 120]]), static=True)
         counts["ground_truth"] = len(poses)
-    rec.log("world/keyframes", rr.Points3D(np.array([T[:3, 3] for T in kf_T.values()]).reshape(-1, 3),
-                                           radii=0.2, colors=[[255, 160, 0]]), static=True)
     pts = [keyframe_points(kf, kf_T[kf.kf_id]) for kf in res.keyframes if kf.kf_id in kf_T]
     pts = np.concatenate(pts) if pts else np.zeros((0, 3))
     rec.log("world/map", rr.Points3D(pts, radii=0.05), static=True)
@@ -123,10 +137,7 @@ def _log_frames(rr, rec, poses, kf_T, res) -> dict[str, int]:
     at_frame = {kf.frame_index: kf for kf in res.keyframes}
     n_images = 0
     for i, T in enumerate(poses):
-        rec.set_time("frame", sequence=i)
-        rec.set_time("time", duration=float(res.timestamps[i]))
-        if np.isfinite(T).all():
-            rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        log_camera(rr, rec, i, res.timestamps[i], T)
         kf = at_frame.get(i)
         if kf is not None and kf.image is not None:
             # JPEG and 16-bit depth: a 300-frame run's recording stays tens of MB, not hundreds

@@ -64,6 +64,7 @@ class Tracker:
         self.session = session
         self.T_world_first = np.eye(4) if T_world_first is None else np.asarray(T_world_first, np.float64)
         self.store = KeyframeStore(self.K, session, first_kf_id)
+        self.estimator = PoseEstimator(self.K, self.hw, cfg, self.seed)
         self.ref: Optional[Keyframe] = None
         self.results: list[TrackResult] = []
         self.new_edges: list[Edge] = []
@@ -82,11 +83,6 @@ class Tracker:
     @property
     def keyframes(self) -> dict[int, Keyframe]:
         return self.store.keyframes
-
-    @property
-    def estimator(self) -> PoseEstimator:
-        # rebuilt on each use: tests and self-calibration may swap ``cfg`` or ``K``
-        return PoseEstimator(self.K, self.hw, self.cfg, self.seed)
 
     def take_new(self) -> tuple[list[Keyframe], list[Edge]]:
         """The keyframes and edges made since the last call (the back end adds them)."""
