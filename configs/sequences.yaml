@@ -50,6 +50,10 @@ sequences:
   # Oxford RobotCar (the DeFeat-Net paper's runs): Bumblebee XB3 left camera, every 5th frame.
   robotcar_day:   {type: robotcar, path: robotcar/2015-08-27-10-06-57, camera: stereo/left, step: 5, condition: day}
   robotcar_night: {type: robotcar, path: robotcar/2014-12-16-18-44-24, camera: stereo/left, step: 5, condition: night}
+  # The same runs for training (configs/train/robotcar_day_night.yaml): every 2nd frame (8 Hz, about KITTI's
+  # 10 Hz spacing between the frames of a training triplet).
+  robotcar_day_train:   {type: robotcar, path: robotcar/2015-08-27-10-06-57, camera: stereo/left, step: 2, condition: day}
+  robotcar_night_train: {type: robotcar, path: robotcar/2014-12-16-18-44-24, camera: stereo/left, step: 2, condition: night}
 
   # RobotCar Seasons (reference + query conditions), rear camera.
   robotcar_seasons_overcast_reference: {type: robotcar_seasons, path: robotcar_seasons, condition: overcast-reference, camera: rear}

@@ -16,7 +16,8 @@ loss:
   feat_warp_weight: 0.25
   contrastive_weight: 0.25
   feat_warp_warmup: 1500
-  known_warp_weight: 0.25
+  feat_warp_trains_features: false
+  known_warp_weight: 2.0
 train:
   batch_size: 12
   lr: 1.0e-4

@@ -116,6 +116,14 @@ def _warp_scale(images, disp, poses, K, cfg, identity, generator):
     return photo, corr, index, mask
 
 
+def _with_same_pixel(neg_pix: torch.Tensor, neg_valid: torch.Tensor, src_pix: torch.Tensor, tgt_pix: torch.Tensor,
+                     min_flow: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mined negatives (B, P, N, 2) / (B, P, N) plus the source pixel itself in the support frame, valid where
+    the positive moved at least ``min_flow`` px: a descriptor of position would match there."""
+    moved = (tgt_pix.to(torch.float64) - src_pix.to(torch.float64)).norm(dim=-1) >= min_flow
+    return torch.cat([neg_pix, src_pix[:, :, None]], dim=2), torch.cat([neg_valid, moved[..., None]], dim=2)
+
+
 def _contrastive(feats, corr, index, mask, cfg, generator):
     f_t = feats[0]
     B, _, H, W = f_t.shape
@@ -131,6 +139,8 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
         tgt_pix = pix.detach().reshape(B, H * W, 2).gather(1, order[..., None].expand(-1, -1, 2))
         neg_pix, neg_valid = mine_negatives(tgt_pix, H, W, cfg.n_negatives, cfg.mining, generator,
                                             cfg.local_radius, cfg.global_min_dist)
+        if cfg.same_pixel_negative:
+            neg_pix, neg_valid = _with_same_pixel(neg_pix, neg_valid, src_pix, tgt_pix, cfg.local_radius[0])
         t = pixelwise_contrastive(f_t, feats[k], src_pix, tgt_pix, pos_valid, neg_pix, neg_valid,
                                   cfg.margin)
         sums = sums + torch.stack([t.pos_sum, t.neg_sum, t.n_pos, t.n_neg])

@@ -1,4 +1,4 @@
-"""The eight CLIs as a user runs them (``python -m ...``): bad input gives one message, no traceback;
+"""The nine CLIs as a user runs them (``python -m ...``): bad input gives one message, no traceback;
 ``DEFEAT_DEBUG=1`` brings the traceback back for whoever debugs."""
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ CASES = {
     "defeat.train": (["--config", "{tmp}/none.yaml", "--out", "{tmp}/run"], 2, "not found"),
     "defeat.export": (["--run", "{tmp}/none", "--out", "{tmp}/x.pt"], 2, "not found"),
     "defeat.predict": (["--checkpoint", "{tmp}/none.pt", "--images", "{tmp}", "--out", "{tmp}/o"], 2, "no images"),
+    "defeat.depth_eval": (["--protocol", "kitti_eigen", "--checkpoint", "{tmp}/none.pt"], 2, "not found"),
     "defeat.data": (["check", "--sequence", "{tmp}/nowhere"], 1, "missing or broken"),
     "defeat.data.synthetic": (["--out", "{tmp}/file", "--frames", "2"], 2, "is a file"),
     "slam.run": (["--set", "tracker.ratio=-5"], 2, "tracker.ratio"),

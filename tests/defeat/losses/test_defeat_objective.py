@@ -152,3 +152,43 @@ def test_feature_warp_can_leave_the_descriptors_to_the_contrastive_terms():
     torch.testing.assert_close(grads[True][1], grads[False][1])
     assert all(g is not None and g.abs().sum() > 0 for g in grads[True][2])
     assert all(g is None or g.abs().sum() == 0 for g in grads[False][2])
+
+
+def test_same_pixel_negative_appends_the_source_pixel_where_the_match_moved():
+    from defeat.losses.objective import _with_same_pixel
+    g = torch.Generator().manual_seed(1)
+    neg = torch.randint(0, 20, (2, 5, 3, 2), generator=g)
+    ok = torch.rand(2, 5, 3, generator=g) > 0.3
+    src = torch.randint(0, 20, (2, 5, 2), generator=g)
+    tgt = src.double() + torch.tensor([[0.0, 0.0], [3.0, 0.0], [2.0, 2.0], [0.0, -5.5], [2.9, 0.1]]).double()
+    got_pix, got_ok = _with_same_pixel(neg, ok, src, tgt, 3.0)
+    assert got_pix.shape == (2, 5, 4, 2) and got_ok.shape == (2, 5, 4)
+    assert torch.equal(got_pix[:, :, :3], neg) and torch.equal(got_ok[:, :, :3], ok)
+    for b in range(2):
+        for p in range(5):
+            assert got_pix[b, p, 3].tolist() == src[b, p].tolist()
+            du, dv = (tgt[b, p] - src[b, p]).tolist()
+            assert bool(got_ok[b, p, 3]) == ((du * du + dv * dv) ** 0.5 >= 3.0)
+
+
+def _positional_code(H, W, n=4):
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    code = torch.stack([torch.sin(u / 9.0), torch.cos(u / 9.0), torch.sin(v / 7.0), torch.cos(v / 7.0)][:n])
+    return F.normalize(code, dim=0)[None]
+
+
+def test_same_pixel_negative_penalises_a_code_of_position_and_nothing_without_motion():
+    images, disps, poses, K = _scene()
+    H, W = images[0].shape[-2:]
+    code = {k: _positional_code(H, W) for k in KEYS}
+    base = dict(local_radius=(1.0, 10.0), global_min_dist=10.0, automask=False)  # the plane moves 1-3 px
+
+    def contrastive(p, **kw):
+        cfg = LossConfig(**base, **kw)
+        return defeat_objective(images, disps, p, K, code, cfg, torch.Generator().manual_seed(0))["contrastive"]
+
+    # driving forwards: the same pixel is a near-perfect match for a positional code, now a negative
+    assert contrastive(poses, same_pixel_negative=True) > contrastive(poses) + 1e-3
+    # no motion: every same-pixel negative is invalid and the loss is unchanged, bit for bit
+    still = {k: torch.eye(4)[None] for k in (-1, 1)}
+    assert torch.equal(contrastive(still, same_pixel_negative=True), contrastive(still))
