@@ -37,6 +37,8 @@ def speed_rows(s: dict) -> list[dict]:
         size = "x".join(str(x) for x in v.get("working_size") or s.get("nets_size") or [])
         out.append(row("speed", f"SLAM / bare forward at {size}, {name}", "ratio", ratio,
                        "" if ratio is not None else "no bare timing at this working size"))
+    for name, v in s.get("recording_over_run", {}).items():
+        out.append(row("speed", f"rerun recording / run time, defeat, {name}", "ratio", v, "slam.run --rerun; target <= 0.10"))
     p = s.get("profile", {})
     tb = p.get("train_batch", "?")
     out += [row("speed", f"training step (batch {tb})", "s", s.get("train_step_s")),

@@ -5,6 +5,7 @@ as ``{"error": "..."}`` in its place so one broken cell never hides the rest of 
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -14,6 +15,7 @@ import numpy as np
 from .bench_runner import REPO, Runner, StepError, SyntheticGT, ensure_synthetic, parse_json_stdout
 from .reference_vo import ReferenceVOConfig, evaluate_reference
 
+RECORDED = "synthetic_night"  # its defeat run also writes a rerun recording when the [view] extra is installed
 FRONTENDS = ("defeat", "orb", "sift", "xfeat", "posenet")  # xfeat: slam.run needs the [xfeat] extra
 # Names slam.run might give per-frame wall times (the bench reads whichever it finds).
 FRAME_TIME_KEYS = ("frame_seconds", "frame_times", "per_frame_seconds")
@@ -158,7 +160,10 @@ def read_frame_times(run_dir: Path, metrics: dict) -> list[float] | None:
 def _accuracy_entry(m: dict) -> dict:
     keep = ("ate_sim3", "ate_se3", "rpe_trans", "rpe_rot_deg", "fps", "seconds", "frames", "keyframes",
             "tracking_failures", "loop_closures", "working_size", "checkpoint")
-    return {k: m.get(k) for k in keep}
+    out = {k: m.get(k) for k in keep}
+    if "recording" in m:
+        out["recording_s"] = m["recording"].get("seconds")
+    return out
 
 
 # -- sections ----------------------------------------------------------------------------------
@@ -213,6 +218,8 @@ def section_accuracy(ctx: BenchContext) -> dict:
                 continue
             config = accuracy_config(name, fe)
             extra = ("--config", config) if config is not None else ()
+            if fe == "defeat" and name == RECORDED and importlib.util.find_spec("rerun") is not None:
+                extra += ("--rerun",)   # the recording's cost is read off this run (section speed)
             row[fe] = guarded(lambda: _accuracy_entry(slam_run(
                 ctx, sequence, fe, ctx.work / "accuracy" / name / fe, ck, max_frames, log=f"slam_{name}_{fe}",
                 extra=extra)))
@@ -280,6 +287,10 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
         if m.get("fps"):
             slam[name] = {"fps": m["fps"], "working_size": m.get("working_size")}
     res["slam_defeat"] = slam
+    # slam.run --rerun writes the recording after the run: its seconds are all it adds
+    res["recording_over_run"] = {name: row["defeat"]["recording_s"] / row["defeat"]["seconds"]
+                                 for name, row in accuracy.items()
+                                 if row.get("defeat", {}).get("recording_s") is not None and row["defeat"].get("seconds")}
     # Each SLAM run is compared with the bare networks at its own working size (the networks may run at
     # another size than they were trained at), timed once per distinct size.
     bare = {tuple(res["nets_size"] or ()): res["nets_fps"]}

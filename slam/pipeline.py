@@ -61,6 +61,9 @@ class RunResult:
     final_adjustment: dict = field(default_factory=dict)  # statistics of track linking and the global adjustment
     status: list[str] = field(default_factory=list)  # (N,) per frame: "tracked", "predicted" or "lost" (frame_status)
     closures: list[tuple[str, int, int]] = field(default_factory=list)  # (kind, keyframe i, keyframe j), loops and cross-session
+    # the reference's keyframe poses (its world, which a merged run shares), by id: the far ends of the
+    # cross-session closures; empty without a reference or when the merge failed
+    ref_kf_poses: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 def frame_status(r: TrackResult) -> str:
@@ -181,8 +184,6 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     if n <= 0:
         raise ValueError(f"nothing to do: sequence {seq.name} has {len(seq)} frames, max_frames={max_frames}")
-    if cfg["frontend"]["posenet_prior"] not in ("on_failure", "always"):
-        raise ValueError(f"frontend.posenet_prior must be 'on_failure' or 'always', got {cfg['frontend']['posenet_prior']!r}")
     hw = working_size(seq, cfg, predictor)
     K = scale_intrinsics(seq.K, seq.size, hw)
     session = session or seq.name
@@ -298,7 +299,8 @@ class _FrameLoop:
             relocalised=self.relocalised, merge_scale=final.merge_scale, frame_seconds=self.frame_seconds,
             keyframe_reasons=[r.reason for r in tracker.results if r.is_keyframe],
             final_adjustment=final.final_adjustment, status=[frame_status(r) for r in tracker.results],
-            closures=self.bk.graph.closures() + [("cross_session", c.live_id, c.ref_id) for c in self.bk.cross])
+            closures=self.bk.graph.closures() + [("cross_session", c.live_id, c.ref_id) for c in self.bk.cross],
+            ref_kf_poses=dict(self.bk.ref_poses) if final.merge_scale is not None else {})
 
 
 class _threads:

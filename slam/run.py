@@ -177,9 +177,14 @@ def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkp
 
         gt = seq.poses[: len(res.poses)] if seq.poses is not None else None
         t0 = time.perf_counter()
-        metrics["recording"] = write_recording(tmp / "run.rrd", res, res.closures, gt, name=str(seq.name))
+        try:
+            metrics["recording"] = write_recording(tmp / "run.rrd", res, res.closures, gt, name=str(seq.name))
+            paths["recording"] = tmp / "run.rrd"
+        except Exception as exc:  # noqa: BLE001 - the viewer's file must never cost the run its outputs
+            log.warning("the rerun recording failed (%s: %s); the run's other outputs are written", type(exc).__name__, exc)
+            metrics["recording"] = {"error": f"{type(exc).__name__}: {exc}"}
+            (tmp / "run.rrd").unlink(missing_ok=True)
         metrics["recording"]["seconds"] = time.perf_counter() - t0  # beside the run's own "seconds"
-        paths["recording"] = tmp / "run.rrd"
     metrics["outputs"] = {k: str(out / Path(v).name) for k, v in paths.items()}
     paths["metrics"].write_text(json.dumps(metrics, indent=2, default=_json_default))
     return metrics

@@ -1,9 +1,10 @@
-"""Open a run's rerun recording: ``python -m slam.view RUN_DIR [--no-spawn]``.
+"""Open a run's rerun recording: ``python -m slam.view RUN_DIR [--no-spawn] [--png FILE]``.
 
 ``RUN_DIR`` is a ``slam.run`` output folder. With ``run.rrd`` there (``slam.run --rerun``, the demo's runs)
 the viewer opens it; otherwise a recording is first built from the folder's files (the trajectory, the
 keyframes and, after ``--map``, ``map_points.ply``) and saved as ``RUN_DIR/run.rrd``. ``--no-spawn`` only
-writes or names the recording (for a machine without a display: copy it and run ``rerun run.rrd``).
+writes or names the recording (for a machine without a display: copy it and run ``rerun run.rrd``);
+``--png FILE`` also draws a still, top-down picture of it (slam.io.recording_figure) and does not spawn.
 """
 from __future__ import annotations
 
@@ -55,17 +56,23 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m slam.view", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=existing_dir, help="a slam.run output folder")
     p.add_argument("--no-spawn", action="store_true", help="write or name the recording, do not open the viewer")
+    p.add_argument("--png", type=Path, default=None, help="also draw a top-down picture of the recording (no viewer)")
     a = p.parse_args(argv)
-    return guarded(lambda: _main(a.run_dir, a.no_spawn))
+    return guarded(lambda: _main(a.run_dir, a.no_spawn or a.png is not None, a.png))
 
 
-def _main(run_dir: Path, no_spawn: bool) -> int:
+def _main(run_dir: Path, no_spawn: bool, png: Path | None = None) -> int:
     path = run_dir / RECORDING
     if not path.is_file():
         counts: dict = {}
         atomic_write(path, lambda tmp: counts.update(recording_from_folder(run_dir, tmp)))
         print(f"wrote {path} ({counts['frames']} frames, {counts['keyframes']} keyframes, "
               f"{counts['map_points']} map points)")
+    if png is not None:
+        from .io.recording_figure import draw_overview
+
+        atomic_write(png, lambda tmp: draw_overview(path, tmp, title=f"{run_dir.name}: {path.name}"))
+        print(f"wrote {png}")
     if no_spawn:
         print(path)
         return 0

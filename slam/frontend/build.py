@@ -17,6 +17,7 @@ from defeat.checkpoint import shipped_checkpoint
 
 from ..backend.place import dense_global_descriptor
 from ..geometry_est import sample_map
+from ..schema import FRONTEND_KINDS
 from ..types import FrameFeatures, Keyframe
 from .classical import ClassicalSource, FeatureSource, _learned_depth
 from .keypoints import detect, sample_descriptors
@@ -109,7 +110,7 @@ def load_predictor(checkpoint: Optional[str | Path], device: str = "auto",
     return pred
 
 
-FRONTENDS = ("defeat", "orb", "sift", "xfeat")  # the names build_source knows (--frontend)
+FRONTENDS = FRONTEND_KINDS  # the names build_source knows (--frontend): the schema's frontend kinds
 
 
 def build_source(kind: str, cfg: dict, predictor=None) -> FeatureSource:

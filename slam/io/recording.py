@@ -6,7 +6,8 @@ else in the run's own (camera x right, y down, z forward; the first keyframe at 
 
 - ``world/trajectory`` (the estimated path), ``world/ground_truth``, ``world/keyframes`` (their centres),
   ``world/map`` (keyframe keypoints with depth, back-projected), ``world/closures/loop`` and
-  ``world/closures/cross_session`` (segments between the keyframes they join): static;
+  ``world/closures/cross_session`` (segments between the keyframes they join; a cross-session closure ends at
+  a keyframe of the reference run, whose centres are ``world/reference/keyframes``): static;
 - ``world/camera``: each frame's pose on the ``frame`` and ``time`` timelines, with its intrinsics
   (``Pinhole``); at keyframes also ``world/camera/image`` and, with learned depth, ``world/camera/depth``.
 
@@ -96,13 +97,14 @@ def write_recording(path: str | Path, res, closures: list[tuple[str, int, int]],
     rec.save(str(path))
     poses = _poses(sim, res.poses)
     kf_T = {k: _poses(sim, T[None])[0] for k, T in res.kf_poses.items()}
-    counts = _log_static(rr, rec, poses, kf_T, res, closures, gt)
+    ref_T = {k: _poses(sim, T[None])[0] for k, T in res.ref_kf_poses.items()}
+    counts = _log_static(rr, rec, poses, kf_T, ref_T, res, closures, gt)
     counts.update(_log_frames(rr, rec, poses, kf_T, res))
     rec.flush()
     return counts
 
 
-def _log_static(rr, rec, poses, kf_T, res, closures, gt) -> dict[str, int]:
+def _log_static(rr, rec, poses, kf_T, ref_T, res, closures, gt) -> dict[str, int]:
     centres = poses[np.isfinite(poses).all(axis=(1, 2)), :3, 3]
     log_path_and_keyframes(rr, rec, centres, np.array([T[:3, 3] for T in kf_T.values()]))
     counts = {"frames": len(poses), "keyframes": len(kf_T)}
@@ -113,8 +115,13 @@ def _log_static(rr, rec, poses, kf_T, res, closures, gt) -> dict[str, int]:
     pts = np.concatenate(pts) if pts else np.zeros((0, 3))
     rec.log("world/map", rr.Points3D(pts, radii=0.05), static=True)
     counts["map_points"] = len(pts)
-    for kind, colour in (("loop", [0, 200, 0]), ("cross_session", [220, 0, 220])):
-        segs = [np.stack([kf_T[i][:3, 3], kf_T[j][:3, 3]]) for k, i, j in closures if k == kind and i in kf_T and j in kf_T]
+    if ref_T:
+        rec.log("world/reference/keyframes", rr.Points3D(np.array([T[:3, 3] for T in ref_T.values()]), radii=0.15,
+                                                         colors=[[150, 150, 255]]), static=True)
+        counts["reference_keyframes"] = len(ref_T)
+    # a loop joins two keyframes of this run; a cross-session closure one of this run to one of the reference
+    for kind, colour, far in (("loop", [0, 200, 0], kf_T), ("cross_session", [220, 0, 220], ref_T)):
+        segs = [np.stack([kf_T[i][:3, 3], far[j][:3, 3]]) for k, i, j in closures if k == kind and i in kf_T and j in far]
         rec.log(f"world/closures/{kind}", rr.LineStrips3D(segs, colors=[colour]), static=True)
         counts[kind] = len(segs)
     return counts

@@ -10,7 +10,7 @@ import pytest
 
 from eval.bench import main
 from eval.bench_features import Pair, choose_pairs, classical_descriptors, score_pairs
-from eval.bench_report import build_rows, format_markdown, format_table, format_value
+from eval.bench_report import build_rows, format_markdown, format_table, format_value, speed_rows
 from eval.bench_runner import Runner, StepError, SyntheticGT, parse_json_stdout, read_calib_K
 from eval.bench_sections import BenchConfig, probe_costs, read_frame_times, same_place_probe, section_speed
 
@@ -100,6 +100,11 @@ def test_speed_ratio_against_the_bare_forward_at_each_working_size():
     assert asked == [(192, 640)]  # timed once per distinct size other than the profile's
     assert s["slam_over_nets"] == {"a": 0.2, "b": 0.8, "b2": 0.2} and set(s["slam_defeat"]) == {"a", "b", "b2"}
     assert s["bare_fps_at"] == {"96x320": 10.0, "192x640": 5.0}
+    assert s["recording_over_run"] == {}
+    acc["a"]["defeat"].update(recording_s=0.5, seconds=100.0)
+    s = section_speed(None, profile, acc, bare_fps=lambda size: 5.0)
+    assert s["recording_over_run"] == {"a": 0.005}
+    assert [r["value"] for r in speed_rows(s) if r["metric"] == "ratio" and "rerun" in r["case"]] == [0.005]
 
 
 def test_probe_costs_and_frame_time_readers(tmp_path):

@@ -90,3 +90,35 @@ def test_depth_images_are_16_bit_steps():
     got = _depth_u16(d, (2, 2))
     assert got.dtype == np.uint16 and got.tolist() == [[int(DEPTH_STEPS), 0], [0, 65535]]  # NaN, 0: none; far: clipped
     assert _depth_u16(np.full((2, 3), 2.0, np.float32), (4, 6)).shape == (4, 6)
+
+
+def test_a_failed_recording_costs_the_run_nothing(tmp_path, monkeypatch):
+    import slam.io.recording as recording
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(recording, "write_recording", broken)
+    out = tmp_path / "run"
+    assert main(["--sequence", "kitti_07", "--data-root", str(DATA), "--max-frames", "6", "--out", str(out), "--rerun",
+                 *FAST]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["recording"]["error"] == "RuntimeError: disk full" and "recording" not in m["outputs"]
+    assert not (out / "run.rrd").exists() and len(read_tum(out / "trajectory.tum.txt")[0]) == 6
+
+
+def test_view_draws_a_picture_of_the_recording(recorded, tmp_path, capsys):
+    import cv2
+
+    from slam.io.recording_figure import read_static
+    from slam.view import main as view
+
+    png = tmp_path / "overview.png"
+    assert view([str(recorded), "--png", str(png)]) == 0   # --png never spawns the viewer
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 300 and img.shape[1] > 300
+    blue = np.abs(img.astype(int) - [180, 119, 31]).max(axis=2) < 30   # the path and keyframes (tab:blue, BGR)
+    assert blue.sum() > 200
+    ents = read_static(recorded / "run.rrd")
+    m = json.loads((recorded / "metrics.json").read_text())
+    assert len(ents["/world/keyframes"]["Points3D:positions"][0]) == m["keyframes"]
