@@ -71,12 +71,23 @@ def _main(run_dir: Path, no_spawn: bool, png: Path | None = None) -> int:
     if png is not None:
         from .io.recording_figure import draw_overview
 
-        atomic_write(png, lambda tmp: draw_overview(path, tmp, title=f"{run_dir.name}: {path.name}"))
+        atomic_write(png, lambda tmp: draw_overview(path, tmp, title=_title(run_dir)))
         print(f"wrote {png}")
     if no_spawn:
         print(path)
         return 0
     return subprocess.call([sys.executable, "-m", "rerun", str(path)])
+
+
+def _title(run_dir: Path) -> str:
+    """"synthetic_night [defeat], ATE 5.96 m, 66 cross-session closures" from the run's metrics.json."""
+    try:
+        m = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return run_dir.name
+    ate = f", ATE (Sim3) {m['ate_sim3']:.2f} m" if isinstance(m.get("ate_sim3"), (int, float)) else ""
+    cross = f", {m['cross_session_closures']} cross-session closures" if m.get("cross_session_closures") else ""
+    return f"{m.get('sequence', run_dir.name)} [{m.get('frontend', '?')}]{ate}{cross}"
 
 
 if __name__ == "__main__":
