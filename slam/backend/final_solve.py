@@ -68,9 +68,8 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
     adjustment than without a merge), and the adjustment undoes the bend: on synthetic night against
     the day run (defeat) the ATE got worse or stayed the same, never better (docs/experiments.md).
     """
+    tracker.store.set_poses({k: after[k] for k in tracker.keyframes}, keep_window_rigid=False)
     live = sorted(tracker.keyframes.values(), key=lambda k: k.kf_id)
-    for kf in live:
-        kf.T_world_cam = after[kf.kf_id]
     gba = GlobalBAConfig(**cfg["global_ba"])
     if merged:  # as if the stage were off: no linking, no adjustment
         log.info("global bundle adjustment skipped after the session merge")
@@ -89,10 +88,13 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
         log.info("%d two-view rotation factors for the final adjustment", len(extra))
         factors = factors + extra
     try:
-        stats = adjust_all(live, K, factors, anchors, gba, LocalBAConfig(**cfg["local_ba"]))
-    except RuntimeError as e:  # gtsam failed inside the solve, before anything was written back
+        adj = adjust_all(live, K, factors, anchors, gba, LocalBAConfig(**cfg["local_ba"]))
+    except RuntimeError as e:  # gtsam failed inside the solve: nothing was applied
         log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
-        stats = None
+        adj = None
+    if adj is not None:
+        tracker.store.apply(adj)
+    stats = adj.stats if adj is not None else None
     if stats is not None:
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
                  len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
@@ -112,16 +114,5 @@ def merge_reference(tracker: Tracker, bk: RunGraph, cfg: dict, after: dict) -> t
     merged = bk.merge({k: after[k] for k in tracker.keyframes})
     if merged is None:
         return after, None
-    rescale_depth(tracker.keyframes.values(), merged[0].s)
+    tracker.store.rescale_depth(merged[0].s)   # merged keyframes' depths in the reference's unit
     return merged[1], merged[0].s
-
-
-def rescale_depth(keyframes, s: float) -> None:
-    """Keypoint depths and depth maps of merged keyframes in the reference's unit (``s`` live -> reference)."""
-    if s == 1.0:
-        return
-    for kf in keyframes:
-        if kf.feats.kp_depth is not None:
-            kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * s).astype(np.float32)
-        if kf.feats.depth is not None:
-            kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * s).astype(np.float32)

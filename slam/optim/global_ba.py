@@ -23,7 +23,8 @@ import numpy as np
 
 from ..schema import GlobalBAConfig
 from ..types import Keyframe
-from .local_ba import LocalBAConfig, bundle_adjust, gather_tracks, observation_errors, summarise, write_back
+from .adjustment import Adjustment, compute
+from .local_ba import LocalBAConfig, bundle_adjust, gather_tracks, observation_errors, summarise
 
 
 def held_start(n_keyframes: int, cfg: GlobalBAConfig) -> int:
@@ -53,11 +54,12 @@ def shared_tracks(keyframes: list[Keyframe]) -> dict[tuple[int, int], int]:
 
 
 def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], anchors: dict[int, np.ndarray],
-               cfg: GlobalBAConfig, ba: LocalBAConfig) -> Optional[dict]:
-    """Adjust ``keyframes`` (the live run, oldest first) in place; returns statistics or None if skipped.
+               cfg: GlobalBAConfig, ba: LocalBAConfig) -> Optional[Adjustment]:
+    """Adjust ``keyframes`` (the live run, oldest first): the :class:`~slam.optim.adjustment.Adjustment` for the
+    keyframe store to apply, its statistics in ``stats`` (None if skipped). The keyframes are not changed.
 
     Args:
-        keyframes: live keyframes; their poses, ``kp_depth`` and ``landmarks`` are updated.
+        keyframes: live keyframes (the adjustment holds their new poses, ``kp_depth`` and track outliers).
         K: (3, 3) intrinsics at working resolution.
         factors: the pose graph's ``(kind, i, j, T_i_j, noise)`` (:meth:`PoseGraph.relative_factors`).
         anchors: poses of keyframes that are held and observe nothing here (reference session).
@@ -87,11 +89,10 @@ def adjust_all(keyframes: list[Keyframe], K: np.ndarray, factors: list[tuple], a
     poses, pts_ba, err, K_ba = bundle_adjust(poses0, K, cam, pidx, uv, pts, held, run, between=between,
                                              refine_focal=cfg.refine_focal)
     n = len(keyframes)
-    write_back(keyframes, held[:n], poses[:n], cam, kp, pidx, pts_ba, err, ba)
     stats = summarise(before, err, len(pts), ba)
     stats["edges"] = len(between)
+    adj = compute(keyframes, held[:n], poses[:n], cam, kp, pidx, pts_ba, err, ba, stats)
     if cfg.refine_focal:
-        for kf in keyframes:
-            kf.K = K_ba.copy()
+        adj.K = K_ba.copy()
         stats["focal_before"], stats["focal_after"] = float(K[0, 0]), float(K_ba[0, 0])
-    return stats
+    return adj

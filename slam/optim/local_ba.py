@@ -19,6 +19,7 @@ import numpy as np
 from ..geometry_est import backproject, inv_pose, project, transform
 from ..schema import LocalBAConfig
 from ..types import Keyframe
+from .adjustment import Adjustment, compute
 
 
 def ensure_landmarks(kf: Keyframe) -> np.ndarray:
@@ -188,13 +189,13 @@ def _initial_points(window: list[Keyframe], K: np.ndarray, cam: np.ndarray, lm: 
     return pts, np.where(hit, pos, -1)
 
 
-def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> Optional[dict]:
+def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> Optional[Adjustment]:
     """Adjust the newest keyframes of ``window`` (oldest first) and the tracks they share.
 
-    Writes back the adjusted ``T_world_cam`` of the free keyframes, the depth of every inlier
-    observation into ``feats.kp_depth``, and drops outlier observations from their tracks.
-    Returns statistics (``observations``, ``points``, ``rmse_before``, ``rmse_after``, ``outliers``)
-    or None when the window is too small or shares no tracks.
+    Returns the :class:`~slam.optim.adjustment.Adjustment` for the keyframe store to apply (the adjusted
+    ``T_world_cam`` of the free keyframes, the depth of every inlier observation, the outlier observations
+    that leave their tracks) with its statistics (``observations``, ``points``, ``rmse_before``,
+    ``rmse_after``, ``outliers``), or None when the window is too small or shares no tracks.
     """
     n_fixed = min(cfg.fixed, len(window) - 1)
     if n_fixed < min(cfg.fixed, 2):  # one held pose leaves the scale free: wait for a third keyframe
@@ -210,8 +211,7 @@ def refine_window(window: list[Keyframe], K: np.ndarray, cfg: LocalBAConfig) -> 
     before = observation_errors(poses0, K, cam, pidx, uv, pts)
     poses, pts_ba, err, _ = bundle_adjust(poses0, K, cam, pidx, uv, pts, n_fixed, cfg)
     held = np.arange(len(window)) < n_fixed
-    write_back(window, held, poses, cam, kp, pidx, pts_ba, err, cfg)
-    return summarise(before, err, len(pts), cfg)
+    return compute(window, held, poses, cam, kp, pidx, pts_ba, err, cfg, summarise(before, err, len(pts), cfg))
 
 
 def gather_tracks(keyframes: list[Keyframe], K: np.ndarray, max_depth: float) -> Optional[tuple[np.ndarray, ...]]:
@@ -228,26 +228,6 @@ def gather_tracks(keyframes: list[Keyframe], K: np.ndarray, max_depth: float) ->
     pts, pidx = _initial_points(keyframes, K, cam, lm, uv, z, max_depth)
     ok = pidx >= 0
     return cam[ok], kp[ok], pidx[ok], uv[ok], pts
-
-
-def write_back(keyframes: list[Keyframe], held: np.ndarray, poses: list[np.ndarray], cam: np.ndarray,
-               kp: np.ndarray, pidx: np.ndarray, pts: np.ndarray, err: np.ndarray, cfg: LocalBAConfig) -> None:
-    """Adopt an adjustment: free poses, the depth of every inlier observation, outliers leave their track."""
-    for kf, T, h in zip(keyframes, poses, held):
-        if not h:
-            kf.T_world_cam = T
-    inlier = err < cfg.max_error_px
-    for c, kf in enumerate(keyframes):
-        sel = cam == c
-        z = transform(inv_pose(poses[c]), pts[pidx[sel]])[:, 2]
-        good = inlier[sel] & (z > 0) & (z < cfg.max_depth)
-        if kf.feats.kp_depth is None:
-            kf.feats.kp_depth = np.full(len(kf.feats), np.nan, np.float32)
-        kf.feats.kp_depth[kp[sel][good]] = z[good]
-        bad = kp[sel][~inlier[sel]]
-        ensure_landmarks(kf)[bad] = -1
-        if not held[c] and kf.feats.depth is None:  # a triangulated depth its track disowns
-            kf.feats.kp_depth[bad] = np.nan
 
 
 def summarise(before: np.ndarray, err: np.ndarray, n_points: int, cfg: LocalBAConfig) -> dict:

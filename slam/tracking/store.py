@@ -1,7 +1,9 @@
 """The one owner of a session's keyframes and of their landmark ids.
 
 The tracker adds keyframes and joins their landmark tracks here; the back end takes the new ones
-(:meth:`KeyframeStore.take_new`) and sends optimised poses back (:meth:`KeyframeStore.set_poses`).
+(:meth:`KeyframeStore.take_new`) and sends optimised poses back (:meth:`KeyframeStore.set_poses`); bundle
+adjustments come back as data (:meth:`KeyframeStore.apply`), the session merge's unit as a factor
+(:meth:`KeyframeStore.rescale_depth`).
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ from typing import Iterator
 import numpy as np
 
 from ..geometry_est import inv_pose, nearest_rotation
+from ..optim.adjustment import Adjustment, apply_to
 from ..optim.local_ba import associate
 from ..types import FrameFeatures, Keyframe
 
@@ -58,14 +61,14 @@ class KeyframeStore:
         """Join the landmark tracks of the matched keypoints ``pairs`` (K, 2) (slam.optim.local_ba.associate)."""
         self.next_landmark = associate(a, b, pairs, self.next_landmark)
 
-    def set_poses(self, poses: dict[int, np.ndarray]) -> None:
+    def set_poses(self, poses: dict[int, np.ndarray], keep_window_rigid: bool = True) -> None:
         """Adopt optimised keyframe poses.
 
-        The keyframes of the last bundle-adjusted window move as one rigid block with the oldest of
-        them: their relative poses (which agree with their keypoint depths) are the adjustment's,
-        the pose graph only says where the block is.
+        While tracking (``keep_window_rigid``), the keyframes of the last bundle-adjusted window move as one
+        rigid block with the oldest of them: their relative poses (which agree with their keypoint depths) are
+        the adjustment's, the pose graph only says where the block is. The final solve sets every pose as given.
         """
-        win = [k for k in self.rigid_window if k in self.keyframes and k in poses]
+        win = [k for k in self.rigid_window if k in self.keyframes and k in poses] if keep_window_rigid else []
         if win:
             anchor = self.keyframes[win[0]]
             C = np.asarray(poses[win[0]], np.float64) @ inv_pose(anchor.T_world_cam)
@@ -76,3 +79,17 @@ class KeyframeStore:
             T = C @ self.keyframes[kf_id].T_world_cam
             T[:3, :3] = nearest_rotation(T[:3, :3])
             self.keyframes[kf_id].T_world_cam = T
+
+    def apply(self, adj: Adjustment) -> None:
+        """Adopt a bundle adjustment (slam.optim.adjustment): poses, keypoint depths, track outliers, intrinsics."""
+        apply_to(adj, self.keyframes)
+
+    def rescale_depth(self, s: float) -> None:
+        """Keypoint depths and depth maps in another unit (``s`` times: the session merge's live -> reference)."""
+        if s == 1.0:
+            return
+        for kf in self.keyframes.values():
+            if kf.feats.kp_depth is not None:
+                kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * s).astype(np.float32)
+            if kf.feats.depth is not None:
+                kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * s).astype(np.float32)

@@ -169,14 +169,16 @@ class Tracker:
         if not c.enabled:
             return False
         window = self.store.segment(kf.segment)[-c.window:]
-        stats = refine_window(window, self.K, c)
-        if stats is not None:
+        adj = refine_window(window, self.K, c)
+        if adj is not None:
+            self.store.apply(adj)
+            stats = adj.stats
             self.ba_stats.append(stats)
             self.store.rigid_window = [k.kf_id for k in window]
             log.debug("keyframe %d: local BA over %d keyframes, %d points, %d observations (%d outliers), "
                       "rmse %.2f -> %.2f px", kf.kf_id, len(window), stats["points"], stats["observations"],
                       stats["outliers"], stats["rmse_before"], stats["rmse_after"])
-        return stats is not None
+        return adj is not None
 
     def _join_tracks(self, ref: Keyframe, kf: Keyframe, est: PoseEstimate) -> None:
         """Landmark tracks through the accepted matches: the model's inliers, and (monocular) every

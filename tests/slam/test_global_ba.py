@@ -6,7 +6,7 @@ import pytest
 from slam.optim.global_ba import GlobalBAConfig, adjust_all, held_start, shared_tracks
 from slam.optim.local_ba import LocalBAConfig
 
-from test_local_ba import K, _kf, _observe, _pose_err, _rot  # same folder: pytest puts it on sys.path
+from test_local_ba import applied, K, _kf, _observe, _pose_err, _rot  # same folder: pytest puts it on sys.path
 
 
 def _chain(n=10, seed=3):
@@ -67,7 +67,7 @@ def test_adjust_all_removes_scale_drift_and_holds_the_gauge(noise_px, tol_m):
     held = [kf.T_world_cam.copy() for kf in kfs[:2]]
     before = max(_pose_err(kf.T_world_cam, T)[1] for kf, T in zip(kfs, poses))
     assert before > 1.0  # 4 % per keyframe: the last one is metres off
-    stats = adjust_all(kfs, K, [], {}, GlobalBAConfig(iterations=30), LocalBAConfig())
+    stats = applied(adjust_all(kfs, K, [], {}, GlobalBAConfig(iterations=30), LocalBAConfig()), kfs)
     assert stats is not None and stats["rmse_after"] < 0.5 < stats["rmse_before"]
     assert stats["outliers"] == 0
     for kf, T in zip(kfs[:2], held):
@@ -93,7 +93,7 @@ def test_adjust_all_keeps_edges_only_where_tracks_do_not_hold_the_pose():
     wrong[:3, 3] = [3.0, 0, 0]  # an edge the tracks contradict: dropped, it must not pull
     factors = [("odometry", 6, 7, T_true_67, _noise()), ("odometry", 3, 4, wrong, _noise(1e-3)),
                ("loop", 0, 5, np.linalg.inv(poses[0]) @ poses[5], _noise(0.05))]
-    stats = adjust_all(kfs, K, factors, {}, GlobalBAConfig(iterations=30), LocalBAConfig())
+    stats = applied(adjust_all(kfs, K, factors, {}, GlobalBAConfig(iterations=30), LocalBAConfig()), kfs)
     assert stats["edges"] == 2  # the loop and the lost keyframe's edge
     rot, pos = _pose_err(kfs[4].T_world_cam, poses[4])
     assert pos < 0.02 and rot < 0.05
@@ -108,7 +108,7 @@ def test_adjust_all_holds_reference_anchors_and_skips_small_or_disabled_runs():
     T_ref[:3, 3] = [0.0, 0.0, -2.0]
     # a cross-session closure to a held reference keyframe that no keyframe observes tracks with
     factors = [("cross_session", 100, 3, np.linalg.inv(T_ref) @ poses[3], _noise(0.05))]
-    stats = adjust_all(kfs, K, factors, {100: T_ref}, GlobalBAConfig(iterations=20), LocalBAConfig())
+    stats = applied(adjust_all(kfs, K, factors, {100: T_ref}, GlobalBAConfig(iterations=20), LocalBAConfig()), kfs)
     assert stats["edges"] == 1
     assert _pose_err(kfs[3].T_world_cam, poses[3])[1] < 0.02
     assert adjust_all(kfs[:2], K, [], {}, GlobalBAConfig(), LocalBAConfig()) is None
@@ -128,7 +128,7 @@ def test_adjust_all_refines_a_wrong_focal_length():
         kfs = _drifted_keyframes(poses, X, drift=1.0, noise_px=0.2)
         for kf in kfs:
             kf.K = K_wrong.copy()
-        stats = adjust_all(kfs, K_wrong, [], {}, GlobalBAConfig(iterations=30, refine_focal=refine), LocalBAConfig())
+        stats = applied(adjust_all(kfs, K_wrong, [], {}, GlobalBAConfig(iterations=30, refine_focal=refine), LocalBAConfig()), kfs)
         runs[refine] = (kfs, stats)
     kfs, stats = runs[True]
     assert stats["focal_before"] == K_wrong[0, 0]
@@ -162,7 +162,7 @@ def test_held_keyframes_can_sit_inside_the_run():
     m = held_start(len(kfs), cfg)
     assert m == 5
     held = [kf.T_world_cam.copy() for kf in kfs[m:m + 2]]
-    assert adjust_all(kfs, K, [], {}, cfg, LocalBAConfig()) is not None
+    assert applied(adjust_all(kfs, K, [], {}, cfg, LocalBAConfig()), kfs) is not None
     for kf, T in zip(kfs[m:m + 2], held):
         np.testing.assert_array_equal(kf.T_world_cam, T)
     s = np.linalg.norm(held[1][:3, 3] - held[0][:3, 3]) / np.linalg.norm(poses[m + 1][:3, 3] - poses[m][:3, 3])

@@ -3,11 +3,20 @@ import cv2
 import numpy as np
 import pytest
 
+from slam.optim.adjustment import apply_to
 from slam.optim.local_ba import LocalBAConfig, associate, bundle_adjust, refine_window, observation_errors
 from slam.types import FrameFeatures, Keyframe
 
 K = np.array([[300.0, 0, 160], [0, 300.0, 96], [0, 0, 1]])
 HW = (192, 320)
+
+
+def applied(adj, kfs):
+    """Apply an adjustment to plain keyframes (production code goes through the keyframe store); its stats."""
+    if adj is None:
+        return None
+    apply_to(adj, {kf.kf_id: kf for kf in kfs})
+    return adj.stats
 
 
 def _rot(axis, deg):
@@ -148,7 +157,13 @@ def test_refine_window_fixes_the_scale_of_the_newest_keyframe():
         kf = _kf(c, uv[sel], T0, depth=(Xc[:, 2] * (1.1 if c == 3 else 1.0)).astype(np.float32))
         kf.landmarks = pt[sel].astype(np.int64)
         kfs.append(kf)
-    stats = refine_window(kfs, K, LocalBAConfig(window=4, fixed=2, iterations=30))
+    before = [(kf.T_world_cam.copy(), kf.feats.kp_depth.copy(), kf.landmarks.copy()) for kf in kfs]
+    adj = refine_window(kfs, K, LocalBAConfig(window=4, fixed=2, iterations=30))
+    for kf, (T, z, lm) in zip(kfs, before):   # the optimiser only computes; the store applies
+        assert np.array_equal(kf.T_world_cam, T) and np.array_equal(kf.feats.kp_depth, z, equal_nan=True)
+        assert np.array_equal(kf.landmarks, lm)
+    assert set(adj.poses) == {2, 3} and [i for i, _ in adj.changes] == [0, 1, 2, 3]
+    stats = applied(adj, kfs)
     assert stats is not None and stats["rmse_after"] < 0.5 < stats["rmse_before"]
     step_true = np.linalg.norm(poses[3][:3, 3] - poses[2][:3, 3])
     step = np.linalg.norm(kfs[3].T_world_cam[:3, 3] - kfs[2].T_world_cam[:3, 3])

@@ -12,7 +12,7 @@ from slam.pipeline import pass_config
 from slam.types import FrameFeatures, Keyframe
 
 from test_global_ba import _chain, _drifted_keyframes  # same folder: pytest puts it on sys.path
-from test_local_ba import K as K_SMALL, _pose_err, _rot
+from test_local_ba import applied, K as K_SMALL, _pose_err, _rot
 
 K = np.array([[700.0, 0, 610], [0, 700.0, 185], [0, 0, 1]])
 HW = (370, 1220)
@@ -82,7 +82,7 @@ def test_adjust_all_keeps_rotation_factors_between_keyframes_that_share_tracks()
     tight = RotationFactorConfig(sigma_deg=1e-4)
     import gtsam
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, np.radians(tight.sigma_deg)), np.full(3, FREE_TRANSLATION_SIGMA)])
-    stats = adjust_all(kfs, K_SMALL, [("rotation", 4, 5, T, noise)], {}, GlobalBAConfig(iterations=30), LocalBAConfig())
+    stats = applied(adjust_all(kfs, K_SMALL, [("rotation", 4, 5, T, noise)], {}, GlobalBAConfig(iterations=30), LocalBAConfig()), kfs)
     assert stats["edges"] == 1
     got = np.linalg.inv(kfs[4].T_world_cam) @ kfs[5].T_world_cam
     assert _pose_err(got, T)[0] < 0.01
