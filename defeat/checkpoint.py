@@ -5,6 +5,7 @@ loads with ``torch.load(weights_only=True)``: opening one never runs code.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -25,6 +26,11 @@ class CheckpointError(RuntimeError):
 class IncompatibleCheckpoint(CheckpointError):
     """A readable checkpoint whose networks differ from the requested ones (another file of the
     same run would differ the same way, so a resume does not fall back over it)."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes (the provenance of a result: which checkpoint made it)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:

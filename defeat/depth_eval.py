@@ -21,7 +21,6 @@ predictions already on disk is ``python -m eval.depth --pred DIR --gt DIR --prot
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -35,6 +34,7 @@ from common.cli import atomic_write_text, guarded, positive_float, positive_int
 from eval.depth import METRICS, PROTOCOLS, aggregate_depth_metrics, compute_depth_metrics
 
 from . import __version__
+from .checkpoint import file_sha256
 from .data.errors import DatasetError
 from .data.image_io import read_image
 from .data.kitti_raw import GET_DATA, drive_folder, read_raw_calibration, read_split, read_velodyne, velodyne_depth
@@ -52,7 +52,7 @@ def eigen_frames(split: Path, root: Path) -> Iterator[Frame]:
     """The frames of a monodepth2 split list over KITTI raw under ``root``, with velodyne ground truth."""
     calib = {}
     for e in read_split(split):
-        drive = drive_folder(root, e.date, e.folder.split("/")[1])
+        drive = drive_folder(root, e.date, e.drive)
         image = drive / f"image_{e.camera:02d}" / "data" / f"{e.frame:010d}.png"
         velo = drive / "velodyne_points" / "data" / f"{e.frame:010d}.bin"
         if not image.is_file():
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> dict:
         table, per = score(pred, frames, settings)
     ck = Path(args.checkpoint)
     return {"protocol": args.protocol, "settings": settings, "frames_from": source, **table,
-            "checkpoint": str(ck), "checkpoint_sha256": hashlib.sha256(ck.read_bytes()).hexdigest(),
+            "checkpoint": str(ck), "checkpoint_sha256": file_sha256(ck),
             "size": list(pred.input_size), "version": __version__, "config": pred.cfg, "per_image": per}
 
 

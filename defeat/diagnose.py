@@ -33,7 +33,6 @@ computes them on torch tensors pooled over the pairs, and the tests hold the two
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -45,7 +44,7 @@ import torch
 from eval.depth import compute_depth_metrics
 
 from . import __version__
-from .checkpoint import CheckpointError
+from .checkpoint import CheckpointError, file_sha256
 from .config import ConfigError
 from .data.errors import DatasetError
 from .data.registry import open_sequence
@@ -293,10 +292,6 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def run(args: argparse.Namespace) -> dict:
     """Load, diagnose and write ``args.out``; returns the record."""
     pred = DeFeatPredictor.from_checkpoint(args.checkpoint, args.device)
@@ -305,7 +300,7 @@ def run(args: argparse.Namespace) -> dict:
     seq = open_sequence(args.sequence, args.data_root)
     record = diagnose(pred, seq, args.frames, size)
     record.update(sequence=str(args.sequence), sequence_root=str(seq.root), condition=seq.condition,
-                  checkpoint=str(Path(args.checkpoint).resolve()), checkpoint_sha256=_sha256(args.checkpoint),
+                  checkpoint=str(Path(args.checkpoint).resolve()), checkpoint_sha256=file_sha256(args.checkpoint),
                   trained_size=list(pred.trained_size), version=__version__, config=pred.cfg)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -269,6 +269,11 @@ class SplitEntry:
     def date(self) -> str:
         return self.folder.split("/")[0]
 
+    @property
+    def drive(self) -> str:
+        """The drive folder's name (``DATE_drive_XXXX_sync``)."""
+        return self.folder.rsplit("/", 1)[-1]
+
 
 def read_split(path: str | Path) -> list[SplitEntry]:
     """Parse a monodepth2 split list (``eigen_zhou/train_files.txt`` ...)."""

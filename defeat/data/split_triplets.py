@@ -54,7 +54,7 @@ class SplitTriplets:
             by_drive[(e.folder, e.camera)].append(e)
         for (folder, camera), group in sorted(by_drive.items()):
             frames = [e.frame for e in group]
-            seq = read_kitti_raw(root, group[0].date, folder.rsplit("/", 1)[-1], camera)
+            seq = read_kitti_raw(root, group[0].date, group[0].drive, camera)
             pos = {int(f): i for i, f in enumerate(seq.meta["frame_ids"])}
             s = len(self.sequences)
             for f in frames:

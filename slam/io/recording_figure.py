@@ -36,12 +36,20 @@ def _first(ents: dict, entity: str, column: str) -> list:
     return rows[0] if rows else []
 
 
+def _points(ents: dict, entity: str) -> np.ndarray:
+    """(N, 3) positions of an entity's first Points3D row (empty when absent)."""
+    return np.asarray(_first(ents, entity, "Points3D:positions"), float).reshape(-1, 3)
+
+
+def _strip(ents: dict, entity: str) -> np.ndarray:
+    """(N, 3) vertices of an entity's first line strip (empty when absent)."""
+    return np.asarray((_first(ents, entity, "LineStrips3D:strips") or [[]])[0], float).reshape(-1, 3)
+
+
 def _frame_the_path(ax, ents: dict, margin: float = 0.15, least: float = 10.0) -> None:
     """Axis limits around the paths and keyframes (far, stray map points would shrink them to a dot)."""
-    xz = [np.asarray((_first(ents, e, "LineStrips3D:strips") or [[]])[0], float).reshape(-1, 3)
-          for e in ("/world/ground_truth", "/world/trajectory")]
-    xz += [np.asarray(_first(ents, e, "Points3D:positions"), float).reshape(-1, 3)
-           for e in ("/world/keyframes", "/world/reference/keyframes")]
+    xz = [_strip(ents, e) for e in ("/world/ground_truth", "/world/trajectory")]
+    xz += [_points(ents, e) for e in ("/world/keyframes", "/world/reference/keyframes")]
     xz = np.concatenate(xz)[:, [0, 2]]
     if not len(xz):
         return
@@ -60,18 +68,18 @@ def draw_overview(path: str | Path, png: str | Path, title: str = "") -> Path:
 
     ents = read_static(path)
     fig, ax = plt.subplots(figsize=(7, 7), dpi=110)
-    pts = np.asarray(_first(ents, "/world/map", "Points3D:positions"), float).reshape(-1, 3)
+    pts = _points(ents, "/world/map")
     if len(pts) > MAX_MAP_POINTS:
         pts = pts[np.random.default_rng(0).choice(len(pts), MAX_MAP_POINTS, replace=False)]
     ax.scatter(pts[:, 0], pts[:, 2], s=0.3, c="0.75", lw=0, label=f"map points ({len(pts)})")
     for entity, style, label in (("/world/ground_truth", dict(c="0.3", lw=1.0, ls="--"), "ground truth"),
                                  ("/world/trajectory", dict(c="tab:blue", lw=1.6), "estimate")):
-        strip = np.asarray((_first(ents, entity, "LineStrips3D:strips") or [[]])[0], float).reshape(-1, 3)
+        strip = _strip(ents, entity)
         if len(strip):
             ax.plot(strip[:, 0], strip[:, 2], label=label, **style)
     for entity, colour, label in (("/world/keyframes", "tab:blue", "keyframes"),
                                   ("/world/reference/keyframes", "tab:purple", "reference keyframes")):
-        k = np.asarray(_first(ents, entity, "Points3D:positions"), float).reshape(-1, 3)
+        k = _points(ents, entity)
         if len(k):
             ax.scatter(k[:, 0], k[:, 2], s=9, c=colour, label=f"{label} ({len(k)})", zorder=3)
     for entity, colour, label in (("/world/closures/loop", "tab:green", "loop closures"),
