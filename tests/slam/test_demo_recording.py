@@ -13,7 +13,7 @@ from test_recording import _column, _entities  # same folder: pytest puts it on 
 from defeat.data.registry import open_sequence
 from slam.demo import main
 
-FRAMES = 100   # the night run's first cross-session closures come after about 60 frames
+FRAMES = 100   # enough for the night run to verify cross-session closures (none in its first 60: docs/experiments.md)
 
 
 @pytest.fixture(scope="module")
