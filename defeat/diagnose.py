@@ -175,15 +175,40 @@ def _features(pred: DeFeatPredictor, images: torch.Tensor) -> torch.Tensor:
     return torch.cat([pred.features(images[i:i + BATCH]) for i in range(0, len(images), BATCH)]).float()
 
 
-def pair_sums(feats: torch.Tensor, images: torch.Tensor, depths: torch.Tensor, K: torch.Tensor,
+def frame_pairs(n_seq: int, n_frames: int) -> tuple[list[int], list[int], dict[int, int]]:
+    """The pairs (t, t+1) scored on a sequence of ``n_seq`` frames: their first frames ``ts`` (:func:`choose_frames`),
+    every frame to load ``idx`` (sorted) and each frame's row in the loaded batch ``pos``."""
+    ts = choose_frames(n_seq, n_frames).tolist()
+    idx = sorted(set(ts) | {t + 1 for t in ts})
+    return ts, idx, {i: k for k, i in enumerate(idx)}
+
+
+def relative_pose(seq: Sequence, t: int) -> torch.Tensor:
+    """T_b_a (4, 4) float64 of the pair a = t, b = t+1 from the sequence's ground-truth poses."""
+    return torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
+
+
+def match_scores(feats: torch.Tensor, depths: torch.Tensor, K: torch.Tensor, seq: Sequence, ts: list[int],
+                 pos: dict[int, int]) -> dict:
+    """The two feature diagnostics of any dense descriptor ``feats`` (B, n, h, w) of the frames ``pos`` (with
+    ground-truth ``depths`` (B, h, w), K (3, 3) at that size): its positional share over the first frames of
+    the pairs, and how often the true match beats the same pixel (flow > MIN_FLOW_PX), pooled over the pairs."""
+    wins = n = 0
+    for t in ts:
+        src, dst = gt_matches(depths[pos[t]], depths[pos[t + 1]], K, relative_pose(seq, t))
+        w, c = true_match_counts(feats[pos[t]], feats[pos[t + 1]], src, dst)
+        wins, n = wins + w, n + c
+    return {"positional_share": positional_share(feats[[pos[t] for t in ts]].numpy()),
+            "true_match_rate": wins / n if n else None, "true_match_points": n}
+
+
+def warp_sums(feats: torch.Tensor, images: torch.Tensor, depths: torch.Tensor, K: torch.Tensor,
               T_b_a: torch.Tensor, alpha: float) -> dict:
-    """The poolable sums of one frame pair a = t, b = t+1 (``feats`` (2, n, h, w), ``images`` (2, 3, h, w),
-    ``depths`` (2, h, w), K (3, 3), T_b_a (4, 4)): true-match wins and count, warp-error sums and pixels."""
-    src, dst = gt_matches(depths[0], depths[1], K, T_b_a)
-    wins, considered = true_match_counts(feats[0], feats[1], src, dst)
+    """The poolable warp-error sums of one frame pair a = t, b = t+1 (``feats`` (2, n, h, w), ``images``
+    (2, 3, h, w), ``depths`` (2, h, w), K (3, 3), T_b_a (4, 4)) over WARP_SCALES, and the pixels they cover."""
     f_err, pixels = warp_errors(feats[0], feats[1], depths[0], K, T_b_a, WARP_SCALES, alpha)
     p_err, _ = warp_errors(images[0], images[1], depths[0], K, T_b_a, WARP_SCALES, alpha)
-    return {"wins": wins, "considered": considered, "feat": f_err.double(), "photo": p_err.double(), "pixels": pixels}
+    return {"feat": f_err.double(), "photo": p_err.double(), "pixels": pixels}
 
 
 def average_ranks(x: np.ndarray) -> np.ndarray:
@@ -240,9 +265,7 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     if seq.poses is None or seq.depth_loader is None:
         raise DatasetError(seq.root, f"sequence {seq.name!r} has no ground-truth depth and poses",
                            "use a synthetic sequence (synthetic_day, synthetic_night or a rendered folder)")
-    ts = choose_frames(len(seq), n_frames).tolist()
-    idx = sorted(set(ts) | {t + 1 for t in ts})
-    pos = {i: k for k, i in enumerate(idx)}
+    ts, idx, pos = frame_pairs(len(seq), n_frames)
     if not pred.has_features:  # the no-feat ablation: depth and pose only
         images, depths = load_frames(seq, idx, pred.trained_size)
         return {"frames": ts, "pairs": len(ts), "features": False, **_geometry(pred, images, depths, seq, ts, pos)}
@@ -250,11 +273,8 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     feats = _features(pred, images)
     K = torch.from_numpy(scale_intrinsics(seq.K, seq.size, size))
     alpha = float(pred.cfg["loss"]["alpha"])
-    sums = []
-    for t in ts:
-        ab = [pos[t], pos[t + 1]]
-        T_b_a = torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
-        sums.append(pair_sums(feats[ab], images[ab], depths[ab], K, T_b_a, alpha))
+    sums = [warp_sums(feats[[pos[t], pos[t + 1]]], images[[pos[t], pos[t + 1]]], depths[[pos[t], pos[t + 1]]], K,
+                      relative_pose(seq, t), alpha) for t in ts]
     # Depth and pose are scored at the trained size: a --size for FeatNet may be too small for DispNet.
     same = tuple(size) == tuple(pred.trained_size)
     g_images, g_depths = (images, depths) if same else load_frames(seq, idx, pred.trained_size)
@@ -262,10 +282,7 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     total = {k: sum(s[k] for s in sums) for k in sums[0]}
     f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
     p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
-    n = total["considered"]
-    return {"positional_share": positional_share(feats[[pos[t] for t in ts]].numpy()),
-            "true_match_rate": total["wins"] / n if n else None, "true_match_points": n,
-            "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
+    return {**match_scores(feats, depths, K, seq, ts, pos), "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
             "feat_warp_argmin_scale": WARP_SCALES[int(np.argmin(f_curve))],
             "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
             "warp_pixels": total["pixels"], "frames": ts, "pairs": len(ts), "size": list(size),
@@ -279,7 +296,7 @@ def _geometry(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor,
     pred.set_input_size(None)
     try:
         return geometry_scores(pred, images, depths, [(pos[t], pos[t + 1]) for t in ts],
-                               [np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t] for t in ts])
+                               [relative_pose(seq, t).numpy() for t in ts])
     finally:
         pred.set_input_size(run_size)
 

@@ -16,7 +16,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -31,30 +30,17 @@ SIZE = (96, 320)
 XFEAT_SIZE = (192, 640)
 
 
-def scores(feats: torch.Tensor, depths: torch.Tensor, seq, ts: list[int], pos: dict[int, int], K: torch.Tensor) -> dict:
-    wins = n = 0
-    for t in ts:
-        T = torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
-        src, dst = D.gt_matches(depths[pos[t]], depths[pos[t + 1]], K, T)
-        w, c = D.true_match_counts(feats[pos[t]], feats[pos[t + 1]], src, dst)
-        wins, n = wins + w, n + c
-    return {"positional_share": D.positional_share(feats[[pos[t] for t in ts]].numpy()),
-            "true_match_rate": wins / n if n else None, "true_match_points": n}
-
-
 def references(name: str, n_frames: int, xfeat: XFeatSource) -> dict:
     seq = open_sequence(name)
-    ts = D.choose_frames(len(seq), n_frames).tolist()
-    idx = sorted(set(ts) | {t + 1 for t in ts})
-    pos = {i: k for k, i in enumerate(idx)}
+    ts, idx, pos = D.frame_pairs(len(seq), n_frames)
     images, depths = D.load_frames(seq, idx, SIZE)
     big, _ = D.load_frames(seq, idx, XFEAT_SIZE)
     with torch.inference_mode():
         fm = torch.cat([xfeat.model.net(big[i:i + 8])[0] for i in range(0, len(big), 8)])
     fx = F.normalize(F.interpolate(fm, size=SIZE, mode="bilinear", align_corners=False), dim=1)
     K = torch.from_numpy(scale_intrinsics(seq.K, seq.size, SIZE))
-    return {"frames": ts, "size": list(SIZE), "rgb": scores(images.float(), depths, seq, ts, pos, K),
-            "xfeat": scores(fx, depths, seq, ts, pos, K)}
+    return {"frames": ts, "size": list(SIZE), "rgb": D.match_scores(images.float(), depths, K, seq, ts, pos),
+            "xfeat": D.match_scores(fx, depths, K, seq, ts, pos)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -120,7 +120,7 @@ def _load_chunk(seq: Sequence, idx: list[int], hw: tuple[int, int]) -> list[tupl
 
 
 def run_self_calibrated(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None,
-                        reference: Optional[tuple[list[Keyframe], dict]] = None, max_frames: Optional[int] = None,
+                        reference: Optional[list[Keyframe]] = None, max_frames: Optional[int] = None,
                         progress: bool = True, session: Optional[str] = None) -> RunResult:
     """:func:`run_sequence`, repeated ``global_ba.focal_passes`` times when ``global_ba.refine_focal`` is on:
     each pass tracks with the focal length the previous pass's final adjustment estimated.
@@ -165,7 +165,7 @@ def pass_config(cfg: dict, p: int) -> dict:
 
 
 def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None,
-                 reference: Optional[tuple[list[Keyframe], dict]] = None, max_frames: Optional[int] = None,
+                 reference: Optional[list[Keyframe]] = None, max_frames: Optional[int] = None,
                  progress: bool = True, session: Optional[str] = None) -> RunResult:
     """Track ``seq`` with ``source`` and optimise the keyframe pose graph.
 
@@ -174,8 +174,8 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
         cfg: the resolved SLAM config (slam.config.load_config).
         source: the front end.
         predictor: the networks, if any (decides the working size).
-        reference: (keyframes, poses) of a saved run, ids already offset; its keyframes are fixed
-            and serve as cross-session closure candidates.
+        reference: the keyframes of a saved run at their optimised poses, ids already offset
+            (slam.run.load_reference); they are fixed and serve as cross-session closure candidates.
         max_frames: process only the first N frames.
         session: name of this session (default: the sequence name).
     """
@@ -187,7 +187,7 @@ def run_sequence(seq: Sequence, cfg: dict, source: FeatureSource, predictor=None
     hw = working_size(seq, cfg, predictor)
     K = scale_intrinsics(seq.K, seq.size, hw)
     session = session or seq.name
-    if reference is not None and reference[0] and reference[0][0].session == session:
+    if reference and reference[0].session == session:
         session = session + "#live"
     bk = RunGraph(cfg, K, reference)
     chunk = max(1, int(cfg["frontend"]["chunk"]))

@@ -26,6 +26,7 @@ into a temporary folder and renamed into place, other files in --out are left al
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -39,6 +40,7 @@ from common.cli import UsageError, check_writable_dir, guarded, positive_int, pu
 from defeat import __version__
 
 from .schema import FRONTEND_KINDS
+from .types import Keyframe
 
 log = logging.getLogger("slam.run")
 GENERATOR = "slam.run"
@@ -324,7 +326,7 @@ def _main(args) -> int:
                          "`python -m defeat.train --config configs/train/kitti07.yaml` and pass --checkpoint PATH, "
                          "or run a classical front end with --frontend orb|sift")
     source = build_source(frontend, cfg["frontend"], predictor)
-    reference = _load_reference(args.reference, frontend, source.kind, digest) if args.reference else None
+    reference = load_reference(args.reference, frontend, source.kind, digest) if args.reference else None
     res = run_self_calibrated(seq, cfg, source, predictor, reference, args.max_frames, progress=not args.quiet)
     metrics = write_outputs(out, seq, res, cfg, frontend, checkpoint if predictor is not None else None,
                             args.reference, args.map, checkpoint_sha256=digest, recording=args.rerun)
@@ -336,8 +338,10 @@ def _main(args) -> int:
     return 0
 
 
-def _load_reference(folder: str, frontend: str, kind: str, digest: Optional[str]):
-    """(keyframes, poses) of the saved run ``folder``, refused unless made by the same front end (and weights)."""
+def load_reference(folder: str, frontend: str, kind: str, digest: Optional[str]) -> list[Keyframe]:
+    """The keyframes of the saved run ``folder``, each at its optimised pose (where the run's solve left it; the
+    loaded keyframe's own pose is the one it had when saved); refused unless made by the same front end (and
+    weights)."""
     from .io import session as ses
     from .pipeline import REFERENCE_ID_OFFSET
 
@@ -345,7 +349,7 @@ def _load_reference(folder: str, frontend: str, kind: str, digest: Optional[str]
     if frontend == "defeat":  # learned descriptors: only comparable with the same weights
         expect["checkpoint_sha256"] = digest
     kfs, poses, _meta = ses.load_run(Path(folder), expect=expect, id_offset=REFERENCE_ID_OFFSET)
-    return kfs, poses
+    return [dataclasses.replace(kf, T_world_cam=np.asarray(poses[kf.kf_id], np.float64)) for kf in kfs]
 
 
 def _print_summary(name: str, frontend: str, metrics: dict) -> None:

@@ -78,7 +78,9 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
     link = TrackLinkingConfig(**cfg["track_linking"])
     st = None
     if link.enabled and gba.applies(len(live)):
-        st = link_tracks(live, K, tracker.hw, link)
+        links = link_tracks(live, K, tracker.hw, link)
+        tracker.store.relink(links)
+        st = links.stats
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
                  st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
     factors = bk.graph.relative_factors()

@@ -24,7 +24,8 @@ log = logging.getLogger(__name__)
 class RunGraph:
     """Pose graph + place database of one run (and its optional reference session)."""
 
-    def __init__(self, cfg: dict, K: np.ndarray, reference: Optional[tuple[list[Keyframe], dict]] = None) -> None:
+    def __init__(self, cfg: dict, K: np.ndarray, reference: Optional[list[Keyframe]] = None) -> None:
+        """``reference``: the keyframes of a saved session at their optimised poses (fixed; read, never moved)."""
         self.cfg = cfg
         self.focal = float(K[0, 0])
         b = cfg["backend"]
@@ -37,14 +38,12 @@ class RunGraph:
         self.ref_poses: dict[int, np.ndarray] = {}
         self.ref_order: list[int] = []
         if reference is not None:
-            kfs, poses = reference
-            self.ref_poses = {kf.kf_id: np.asarray(poses[kf.kf_id], np.float64) for kf in kfs}
+            self.ref_poses = {kf.kf_id: np.asarray(kf.T_world_cam, np.float64) for kf in reference}
             self.ref_order = sorted(self.ref_poses)
-            for kf in kfs:
-                kf.T_world_cam = np.asarray(poses[kf.kf_id], np.float64)
-                self.graph.add_keyframe(kf.kf_id, kf.T_world_cam, fixed=True)
+            for kf in reference:
+                self.graph.add_keyframe(kf.kf_id, self.ref_poses[kf.kf_id], fixed=True)
                 self._add_place(kf)
-            self.ref_session = kfs[0].session if kfs else None
+            self.ref_session = reference[0].session if reference else None
 
     def _add_place(self, kf: Keyframe) -> None:
         pl.keyframe_descriptor(kf)  # cached on kf.feats before the map it pools is dropped

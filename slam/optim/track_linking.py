@@ -14,6 +14,7 @@ keyframe has a wrong match in it somewhere; it is not joined, its keypoints keep
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -24,7 +25,23 @@ from ..frontend.matching import match
 from ..geometry_est import backproject, inv_pose, project, sampson_distance, transform
 from ..schema import TrackLinkingConfig
 from ..types import Keyframe
-from .local_ba import ensure_landmarks
+
+
+@dataclass
+class TrackLinks:
+    """The joined tracks of some keyframes, as data: the keyframe store adopts them
+    (slam.tracking.store.KeyframeStore.relink)."""
+
+    landmarks: dict[int, np.ndarray]   # kf_id -> (M_k,) int64 landmark ids after the joins
+    next_id: int                       # first free landmark id
+    stats: dict                        # pairs, matches, conflicts, mean_length (see link_tracks)
+
+
+def _landmarks_of(kf: Keyframe) -> np.ndarray:
+    """The keyframe's landmark ids, all -1 where it has none yet (read only)."""
+    if kf.landmarks is None or len(kf.landmarks) != len(kf.feats):
+        return np.full(len(kf.feats), -1, np.int64)
+    return kf.landmarks
 
 
 def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], cfg: TrackLinkingConfig) -> np.ndarray:
@@ -93,16 +110,16 @@ def join_tracks(landmarks: list[np.ndarray], matches: list[tuple[int, int, np.nd
 
 
 def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], cfg: TrackLinkingConfig,
-                next_id: Optional[int] = None) -> dict:
-    """Join the landmark tracks of ``keyframes`` (oldest first) through long-range matches, in place.
+                next_id: Optional[int] = None) -> TrackLinks:
+    """The landmark tracks of ``keyframes`` (oldest first) joined through long-range matches; the keyframes
+    are not changed.
 
     New tracks are numbered from ``next_id`` (default: one past the largest id in ``keyframes``).
-
-    Returns statistics: ``pairs`` matched, ``matches`` kept, ``conflicts`` (components left
-    unjoined), ``mean_length`` (observations per track after) and ``next_id`` (first free id).
+    The statistics: ``pairs`` matched, ``matches`` kept, ``conflicts`` (components left unjoined) and
+    ``mean_length`` (observations per track after).
     """
     n = len(keyframes)
-    landmarks = [ensure_landmarks(kf) for kf in keyframes]
+    landmarks = [_landmarks_of(kf) for kf in keyframes]
     if next_id is None:
         next_id = 1 + max((int(lm.max()) for lm in landmarks if len(lm)), default=-1)
     matches = []
@@ -111,9 +128,8 @@ def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], c
             if keyframes[i].feats.kind == keyframes[j].feats.kind:
                 matches.append((i, j, pair_matches(keyframes[i], keyframes[j], K, hw, cfg)))
     new, next_id, conflicts = join_tracks(landmarks, matches, next_id)
-    for kf, lm in zip(keyframes, new):
-        kf.landmarks = lm
     ids = np.concatenate(new + [np.zeros(0, np.int64)])
     _, length = np.unique(ids[ids >= 0], return_counts=True)
-    return {"pairs": len(matches), "matches": int(sum(len(p) for _, _, p in matches)), "conflicts": conflicts,
-            "mean_length": float(length.mean()) if len(length) else 0.0, "next_id": int(next_id)}
+    stats = {"pairs": len(matches), "matches": int(sum(len(p) for _, _, p in matches)), "conflicts": conflicts,
+             "mean_length": float(length.mean()) if len(length) else 0.0}
+    return TrackLinks({kf.kf_id: lm for kf, lm in zip(keyframes, new)}, int(next_id), stats)

@@ -1,6 +1,7 @@
 """The one owner of a session's keyframes and of their landmark ids.
 
-The tracker adds keyframes and joins their landmark tracks here; the back end takes the new ones
+The tracker adds keyframes and joins their landmark tracks here (track linking's long-range joins come back
+as data, :meth:`KeyframeStore.relink`); the back end takes the new ones
 (:meth:`KeyframeStore.take_new`) and sends optimised poses back (:meth:`KeyframeStore.set_poses`); bundle
 adjustments come back as data (:meth:`KeyframeStore.apply`), the session merge's unit as a factor
 (:meth:`KeyframeStore.rescale_depth`).
@@ -14,6 +15,7 @@ import numpy as np
 from ..geometry_est import inv_pose, nearest_rotation
 from ..optim.adjustment import Adjustment, apply_to
 from ..optim.local_ba import associate
+from ..optim.track_linking import TrackLinks
 from ..types import FrameFeatures, Keyframe
 
 
@@ -79,6 +81,12 @@ class KeyframeStore:
             T = C @ self.keyframes[kf_id].T_world_cam
             T[:3, :3] = nearest_rotation(T[:3, :3])
             self.keyframes[kf_id].T_world_cam = T
+
+    def relink(self, links: TrackLinks) -> None:
+        """Adopt joined landmark tracks (slam.optim.track_linking.link_tracks); later tracks get fresh ids."""
+        for kf_id, lm in links.landmarks.items():
+            self.keyframes[kf_id].landmarks = lm
+        self.next_landmark = max(self.next_landmark, links.next_id)
 
     def apply(self, adj: Adjustment) -> None:
         """Adopt a bundle adjustment (slam.optim.adjustment): poses, keypoint depths, track outliers, intrinsics."""

@@ -16,7 +16,8 @@ def _scene(session_merge: bool):
     cand.kf_id, cand.session = REFERENCE_ID_OFFSET, "day"
     query.kf_id, query.session = 0, "night"
     cfg = load_config(overrides=[f"backend.session_merge={str(session_merge).lower()}"])
-    g = RunGraph(cfg, K, reference=([cand], {cand.kf_id: np.eye(4)}))
+    cand.T_world_cam = np.eye(4)
+    g = RunGraph(cfg, K, reference=[cand])
     return g, query, np.linalg.inv(T_q_c)
 
 

@@ -5,6 +5,7 @@ import numpy as np
 
 from slam.geometry_est import sampson_distance
 from slam.optim.track_linking import TrackLinkingConfig, join_tracks, link_tracks, pair_matches
+from slam.tracking.store import KeyframeStore
 from slam.types import FrameFeatures, Keyframe
 
 from test_global_ba import _chain  # same folder: pytest puts it on sys.path
@@ -161,19 +162,24 @@ def test_link_tracks_joins_tracks_the_tracker_split():
     rng = np.random.default_rng(1)
     desc = rng.normal(size=(len(X), 32)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-    kfs = []
+    kfs, store = [], KeyframeStore(K, "s")
     for c, T in enumerate(poses):
         sel = cam == c
         Xc = (np.linalg.inv(T) @ np.c_[X[pt[sel]], np.ones(sel.sum())].T).T[:, :3]
         f = FrameFeatures(uv[sel].astype(np.float32), desc[pt[sel]], kp_depth=Xc[:, 2].astype(np.float32))
-        kf = Keyframe(c, c, "s", T.copy(), f, np.zeros(HW + (3,), np.uint8), K.copy())
+        kf = store.add(c, np.zeros(HW + (3,), np.uint8), f, T.copy(), 0.0, 0)
         # the tracker's view: a landmark id per point and keyframe *pair*, so tracks are 2 long
         kf.landmarks = np.where(pt[sel] % 2 == c % 2, pt[sel] * 100 + c, pt[sel] * 100 + c - 1)
         kfs.append(kf)
     point_of = [pt[cam == c] for c in range(len(poses))]
     before = np.mean(np.unique(np.concatenate([k.landmarks for k in kfs]), return_counts=True)[1])
-    stats = link_tracks(kfs, K, HW, TrackLinkingConfig(min_gap=1, max_gap=7), next_id=10 ** 6)
+    before_ids = [k.landmarks.copy() for k in kfs]
+    links = link_tracks(kfs, K, HW, TrackLinkingConfig(min_gap=1, max_gap=7), next_id=10 ** 6)
+    stats = links.stats
     assert stats["conflicts"] == 0 and stats["matches"] > 0
+    assert all(np.array_equal(k.landmarks, b) for k, b in zip(kfs, before_ids))  # data only: nothing written
+    store.relink(links)
+    assert store.next_landmark == links.next_id >= 10 ** 6  # every point had a track: none new
     for p in np.unique(pt):
         seen_by = [c for c in range(len(kfs)) if p in point_of[c]]
         ids = {int(kfs[c].landmarks[np.flatnonzero(point_of[c] == p)[0]]) for c in seen_by}
@@ -189,8 +195,9 @@ def test_link_tracks_joins_tracks_the_tracker_split():
 def test_link_tracks_without_pairs_changes_nothing():
     a, b, _ = _two_keyframes()
     a.landmarks = np.arange(len(a.feats), dtype=np.int64)
-    assert link_tracks([a], K, HW, TrackLinkingConfig())["matches"] == 0
-    assert np.array_equal(a.landmarks, np.arange(len(a.feats)))
-    b.landmarks = np.full(len(b.feats), -1, np.int64)
-    stats = link_tracks([a, b], K, HW, TrackLinkingConfig())  # one apart: below min_gap, not matched
-    assert stats["pairs"] == 0 and np.all(b.landmarks == -1) and np.array_equal(a.landmarks, np.arange(len(a.feats)))
+    links = link_tracks([a], K, HW, TrackLinkingConfig())
+    assert links.stats["matches"] == 0 and np.array_equal(links.landmarks[a.kf_id], np.arange(len(a.feats)))
+    b.landmarks = None  # no tracks yet: read as all -1, and left as it was
+    links = link_tracks([a, b], K, HW, TrackLinkingConfig())  # one apart: below min_gap, not matched
+    assert links.stats["pairs"] == 0 and np.all(links.landmarks[b.kf_id] == -1) and b.landmarks is None
+    assert np.array_equal(links.landmarks[a.kf_id], np.arange(len(a.feats)))
