@@ -1,6 +1,6 @@
 """A long training run's resumable state as one compact file that can travel in git.
 
-    python -m defeat.train_state pack --run runs/defeat --out train_state/defeat.pt
+    python -m defeat.train_state pack --run runs/defeat --out train_state/defeat.pt [--moments none]
     python -m defeat.train_state unpack --state train_state/defeat.pt --run runs/defeat
     python -m defeat.train --config configs/train/defeat.yaml --out runs/defeat --resume
     python -m defeat.train_state ablate --checkpoint runs/defeat/checkpoints/step_0001400.pt --run runs/defeat_nofeat
@@ -14,8 +14,10 @@ A training checkpoint is three copies of the weights (the weights and Adam's two
 float32. The packed state keeps the weights, BatchNorm statistics, schedule and step exactly and
 stores Adam's moments in bfloat16 (float32's exponent range, so the second moment of tiny
 gradients does not underflow as in float16): a third smaller, and a resumed run continues within
-bfloat16 rounding of the moments, not bit for bit. The run's ``metrics.jsonl`` and ``run.json``
-travel inside it, so the log of the whole run survives across machines.
+bfloat16 rounding of the moments, not bit for bit. ``--moments none`` leaves the moments out (half the
+file again, for a git history near its budget): the resumed run restarts Adam's moments and their bias
+correction from zero, as a fresh Adam at the run's learning rate, on the exact weights. The run's
+``metrics.jsonl`` and ``run.json`` travel inside it, so the log of the whole run survives across machines.
 """
 from __future__ import annotations
 
@@ -36,12 +38,18 @@ def _cast_moments(optimizer: dict, dtype: torch.dtype) -> dict:
     return {**optimizer, "state": state}
 
 
-def pack(run: Path, out: Path) -> dict:
-    """Write ``run``'s last checkpoint, log and run record to ``out``; returns a summary."""
+def pack(run: Path, out: Path, moments: str = "bfloat16") -> dict:
+    """Write ``run``'s last checkpoint, log and run record to ``out``, Adam's moments in bfloat16 or (``moments``
+    "none") left out; returns a summary."""
     ck = load_checkpoint(run / "checkpoints" / "last.pt")
     if ck["optimizer"] is None:
         raise CheckpointError(f"{run}/checkpoints/last.pt has no optimiser state: not a training checkpoint")
-    ck["optimizer"] = _cast_moments(ck["optimizer"], torch.bfloat16)
+    if moments == "none":
+        ck["optimizer"] = {**ck["optimizer"], "state": {}}
+    elif moments == "bfloat16":
+        ck["optimizer"] = _cast_moments(ck["optimizer"], torch.bfloat16)
+    else:
+        raise CheckpointError(f"moments {moments!r}: expected 'bfloat16' or 'none'")
     files = {}
     for name in ("metrics.jsonl", "run.json"):
         if (run / name).is_file():
@@ -119,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     a = sub.add_parser("pack", help="run folder -> compact state file")
     a.add_argument("--run", required=True)
     a.add_argument("--out", required=True)
+    a.add_argument("--moments", choices=("bfloat16", "none"), default="bfloat16",
+                   help="Adam's moments in bfloat16 (default), or none: the resumed run restarts them")
     b = sub.add_parser("unpack", help="compact state file -> run folder, ready for --resume")
     b.add_argument("--state", required=True)
     b.add_argument("--run", required=True)
@@ -129,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
-            info = pack(Path(args.run), Path(args.out))
+            info = pack(Path(args.run), Path(args.out), args.moments)
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
         elif args.cmd == "ablate":
             info = ablate(Path(args.checkpoint), Path(args.run))

@@ -220,6 +220,28 @@ def test_sigterm_saves_the_step_it_reached(tmp_path, data_root):
     assert _state(out / "checkpoints" / "last.pt")["step"] == steps
 
 
+def test_packed_state_without_moments_restarts_adam(straight_run, tmp_path, data_root):
+    """pack --moments none: the weights and schedule travel exactly in a smaller file; the resumed run's Adam
+    starts its moments (and their bias correction) afresh."""
+    from defeat.train_state import main as state_main
+
+    small, full = tmp_path / "small.pt", tmp_path / "full.pt"
+    assert state_main(["pack", "--run", str(straight_run), "--out", str(small), "--moments", "none"]) == 0
+    assert state_main(["pack", "--run", str(straight_run), "--out", str(full)]) == 0
+    assert small.stat().st_size < 0.7 * full.stat().st_size
+    moved = tmp_path / "moved"
+    assert state_main(["unpack", "--state", str(small), "--run", str(moved)]) == 0
+    src, back = _state(straight_run / "checkpoints" / "last.pt"), _state(moved / "checkpoints" / "last.pt")
+    assert back["optimizer"]["state"] == {} and back["step"] == src["step"] and back["scheduler"] == src["scheduler"]
+    for k, v in src["model"].items():
+        assert torch.equal(v, back["model"][k]), k
+    steps = src["step"] + 1
+    assert main(_args(moved, data_root, steps) + ["--resume"]) == 0
+    after = _state(moved / "checkpoints" / "last.pt")
+    assert after["step"] == steps
+    assert {float(s["step"]) for s in after["optimizer"]["state"].values()} == {1.0}  # one step of a fresh Adam
+
+
 def test_no_feat_ablation_branches_off_the_full_run(straight_run, tmp_path, data_root, capsys):
     """ablate: the full model's checkpoint without FeatNet resumes as the no-feat run; DispNet, PoseNet and
     their Adam moments carry over exactly; refused once the feature-warp loss has trained them."""
