@@ -84,8 +84,6 @@ BOUNDS: dict[str, Check] = {
     "tracker.min_depth_points": COUNT0,
     "tracker.densify_min_deg": NONNEG,
     "tracker.ransac_max_trials": COUNT,
-    "tracker.ransac_confidence": _num(lambda v: 0 < v < 1, "a number in (0, 1)"),
-    "tracker.ransac_trials_multiplier": POS,
     "tracker.max_rotation_change_deg": POS,
     "keyframe.max_parallax_px": POS,
     "keyframe.min_inlier_ratio": FRACTION,

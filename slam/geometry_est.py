@@ -48,8 +48,6 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # 20000 samples find a 20 %-inlier model with 99.8 % chance, and left the classical runs unchanged;
 # 5000 did not (docs/experiments.md).
 RANSAC_MAX_TRIALS = TrackerConfig().ransac_max_trials
-RANSAC_CONFIDENCE = TrackerConfig().ransac_confidence
-RANSAC_TRIALS_MULTIPLIER = TrackerConfig().ransac_trials_multiplier
 
 
 def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -202,8 +200,7 @@ def parallax_deg(T_cur_ref: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
 
 def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_ref: Optional[np.ndarray] = None,
                    max_error_px: float = 1.0, hw: Optional[tuple[int, int]] = None, min_inliers: int = 12,
-                   seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS,
-                   confidence: float = RANSAC_CONFIDENCE, trials_multiplier: float = RANSAC_TRIALS_MULTIPLIER
+                   seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS
                    ) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Relative pose from the essential matrix; translation scaled by the reference depth.
 
@@ -219,8 +216,6 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
         max_error_px: RANSAC threshold (pixels).
         min_parallax_deg: points triangulated with less parallax do not vote on the scale.
         max_trials: RANSAC gives up after this many samples (see ``RANSAC_MAX_TRIALS``).
-        confidence, trials_multiplier: RANSAC stops earlier, after ``trials_multiplier * log(1 - confidence)
-            / log(1 - w^5)`` samples once its best model has inlier ratio w.
 
     Returns:
         (T_cur_ref (4, 4), inlier mask (N,)) or None (too few inliers, or no usable scale).
@@ -236,8 +231,6 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
     opts.random_seed = int(seed)
     opts.min_num_trials = 100
     opts.max_num_trials = int(max_trials)
-    opts.confidence = float(confidence)
-    opts.dyn_num_trials_multiplier = float(trials_multiplier)
     res = pycolmap.estimate_essential_matrix(kp_ref, kp_cur, cam, cam, opts)
     if res is None or int(res["num_inliers"]) < min_inliers:
         return None

@@ -87,10 +87,6 @@ class TrackerConfig:
     densify_min_deg: float = 2.0   # monocular: tracked frames triangulate the keyframe's depth-less matches
     # Essential-matrix RANSAC samples at most (pycolmap's default, 100000, is too slow per frame).
     ransac_max_trials: int = 20000
-    # ... and stops once a model's inlier ratio w makes a better one unlikely: after
-    # multiplier * log(1 - confidence) / log(1 - w^5) samples (pycolmap's rule and defaults)
-    ransac_confidence: float = 0.9999
-    ransac_trials_multiplier: float = 3.0
     max_rotation_change_deg: float = 10.0  # a pose this far in rotation from the prior's is rejected
 
 

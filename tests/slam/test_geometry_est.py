@@ -1,6 +1,5 @@
 """PnP and essential-matrix pose on a synthetic two-view scene with a known pose."""
 import numpy as np
-import pytest
 from scipy.spatial.transform import Rotation
 
 from slam.geometry_est import (backproject, pose_essential, pose_pnp, project, sample_map, transform,
@@ -67,19 +66,6 @@ def test_essential_scale_from_depth():
     # the sample cap: the minimum number of samples still finds this scene's model (20 % outliers)
     capped, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, max_trials=100)
     assert max(_pose_err(T, capped)) < 0.2
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_essential_early_stop_still_finds_a_low_inlier_model(seed):
-    """The textbook stopping rule (99.9 %, no safety multiplier) stops much earlier than pycolmap's default
-    (99.99 %, x3) by design; on a 40 %-inlier scene it still lands on the true model for every seed."""
-    T, kp_ref, z, kp_cur, bad = _scene(seed=10 + seed, outliers=0.6)
-    full = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, seed=seed)
-    early = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, seed=seed,
-                           confidence=0.999, trials_multiplier=1.0)
-    for T_est, inl in (full, early):
-        assert max(_pose_err(T, T_est)) < 0.3
-        assert (inl & bad).sum() <= 0.05 * bad.sum() and inl[~bad].mean() > 0.9
 
 
 def test_triangulate_matches_known_points():

@@ -118,18 +118,6 @@ def test_essential_with_the_prior_step_length():
     assert est.essential_prior_scale(kp_r, kp_c, None) is None
 
 
-def test_essential_gets_the_configured_ransac_budget(monkeypatch):
-    """tracker.ransac_* reach the essential-matrix RANSAC (the run's config, not the module defaults)."""
-    import slam.tracking.estimate as estimate
-
-    seen = {}
-    monkeypatch.setattr(estimate, "pose_essential", lambda *a, **k: seen.update(k))
-    K, kp_r, kp_c, z_r, _ = _two_view()
-    cfg = TrackerConfig(ransac_max_trials=321, ransac_confidence=0.99, ransac_trials_multiplier=1.5)
-    PoseEstimator(K, (192, 640), cfg).essential(kp_r, kp_c, z_r, 25)
-    assert (seen["max_trials"], seen["confidence"], seen["trials_multiplier"]) == (321, 0.99, 1.5)
-
-
 def test_densify_fills_depthless_keypoints_of_the_reference():
     """Monocular: a tracked frame triangulates the reference's matched keypoints that had no depth."""
     from slam.types import FrameFeatures, Keyframe
