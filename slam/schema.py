@@ -83,7 +83,6 @@ class TrackerConfig:
     min_triangulation_deg: float = 0.5   # monocular: new keyframe depths from matches with this parallax ...
     weak_triangulation_deg: float = 0.5  # ... or, where that leaves fewer than min_depth_points, down to this
     min_depth_points: int = 150
-    rescale_triangulation: bool = False  # monocular: pin new triangulations to the reference's scale
     densify_min_deg: float = 2.0   # monocular: tracked frames triangulate the keyframe's depth-less matches
     # Essential-matrix RANSAC samples at most (pycolmap's default, 100000, is too slow per frame).
     ransac_max_trials: int = 20000

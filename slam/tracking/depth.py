@@ -80,11 +80,6 @@ def new_keyframe_depth(K: np.ndarray, cfg: TrackerConfig, ref: Keyframe, feats: 
     if ok_r.any():
         z_transfer[ok_r] = transform(est.T, backproject(kp_r[ok_r], zr[ok_r].astype(np.float64), K))[:, 2]
     z_tri = conditioned_depth(K, cfg, est.T, kp_r, kp_c, np.isfinite(z_transfer))
-    both = np.isfinite(z_tri) & np.isfinite(z_transfer)
-    if cfg.rescale_triangulation and both.sum() >= 10:
-        # pin the fresh triangulations to the scale the reference's points carry: the step's
-        # translation error would otherwise pass straight into the scale of the next keyframe
-        z_tri = z_tri * float(np.median(z_transfer[both] / z_tri[both]))
     z = np.where(np.isfinite(z_tri), z_tri, z_transfer)
     z[~(z > 0)] = np.nan
     out[m[:, 1]] = z
