@@ -94,10 +94,9 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
     except RuntimeError as e:  # gtsam failed inside the solve: nothing was applied
         log.warning("global bundle adjustment failed (%s); keeping the pose-graph poses", str(e).strip()[:200])
         adj = None
+    stats = adj.stats if adj is not None else None
     if adj is not None:
         tracker.store.apply(adj)
-    stats = adj.stats if adj is not None else None
-    if stats is not None:
         log.info("global bundle adjustment: %d keyframes, %d points, rmse %.2f -> %.2f px, %d outliers",
                  len(live), stats["points"], stats["rmse_before"], stats["rmse_after"], stats["outliers"])
         if "focal_after" in stats:

@@ -22,10 +22,16 @@ from ..types import Keyframe
 from .adjustment import Adjustment, compute
 
 
+def landmarks_of(kf: Keyframe) -> np.ndarray:
+    """The keyframe's (M,) int64 landmark ids, a new all -1 array where it has none yet (the keyframe unchanged)."""
+    if kf.landmarks is None or len(kf.landmarks) != len(kf.feats):
+        return np.full(len(kf.feats), -1, np.int64)
+    return kf.landmarks
+
+
 def ensure_landmarks(kf: Keyframe) -> np.ndarray:
     """The keyframe's (M,) int64 landmark ids, created as all -1 when missing."""
-    if kf.landmarks is None or len(kf.landmarks) != len(kf.feats):
-        kf.landmarks = np.full(len(kf.feats), -1, np.int64)
+    kf.landmarks = landmarks_of(kf)
     return kf.landmarks
 
 

@@ -25,6 +25,7 @@ from ..frontend.matching import match
 from ..geometry_est import backproject, inv_pose, project, sampson_distance, transform
 from ..schema import TrackLinkingConfig
 from ..types import Keyframe
+from .local_ba import landmarks_of
 
 
 @dataclass
@@ -35,13 +36,6 @@ class TrackLinks:
     landmarks: dict[int, np.ndarray]   # kf_id -> (M_k,) int64 landmark ids after the joins
     next_id: int                       # first free landmark id
     stats: dict                        # pairs, matches, conflicts, mean_length (see link_tracks)
-
-
-def _landmarks_of(kf: Keyframe) -> np.ndarray:
-    """The keyframe's landmark ids, all -1 where it has none yet (read only)."""
-    if kf.landmarks is None or len(kf.landmarks) != len(kf.feats):
-        return np.full(len(kf.feats), -1, np.int64)
-    return kf.landmarks
 
 
 def pair_matches(a: Keyframe, b: Keyframe, K: np.ndarray, hw: tuple[int, int], cfg: TrackLinkingConfig) -> np.ndarray:
@@ -119,7 +113,7 @@ def link_tracks(keyframes: list[Keyframe], K: np.ndarray, hw: tuple[int, int], c
     ``mean_length`` (observations per track after).
     """
     n = len(keyframes)
-    landmarks = [_landmarks_of(kf) for kf in keyframes]
+    landmarks = [landmarks_of(kf) for kf in keyframes]
     if next_id is None:
         next_id = 1 + max((int(lm.max()) for lm in landmarks if len(lm)), default=-1)
     matches = []
