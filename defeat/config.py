@@ -68,6 +68,7 @@ class LossConfig:
     num_scales: int = 4
     feat_warp_warmup: int = 0           # steps before the feature-warp loss trains depth and pose
     feat_warp_trains_features: bool = True  # False: L_F's gradient reaches DispNet and PoseNet, not FeatNet
+    feat_warp_trains_depth: bool = True     # False: L_F's gradient reaches PoseNet (and FeatNet), not DispNet
     # Video positives also get the *same pixel* of the support frame as a negative where the implied flow
     # is at least local_radius[0] px: the one place a code of pixel position puts the match (not the paper's).
     same_pixel_negative: bool = False

@@ -189,6 +189,10 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         smooth.append(edge_aware_smoothness(disp, img_s) / 2 ** s)
         if s == 0:
             corr0, index0, mask0 = corr, index, mask
+            if not cfg.feat_warp_trains_depth:
+                # the same correspondences through a detached depth: L_F's gradient reaches the pose only
+                depth0 = disp_to_depth(disp_full.detach(), cfg.min_depth, cfg.max_depth)[1]
+                corr_fw = {k: correspondence_map(depth0, poses[k], K) for k in SUPPORT}
 
     out = {"photo": torch.stack(photo).mean(), "smooth": cfg.smooth_weight * torch.stack(smooth).mean()}
     zero = out["photo"].new_zeros(())
@@ -197,7 +201,7 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         # feat_warp_trains_features False: L_F steers depth and pose only; the descriptors it compares are
         # shaped by the contrastive terms alone (through L_F they drift towards smooth, positional codes)
         fw = feats if cfg.feat_warp_trains_features else {k: f.detach() for k, f in feats.items()}
-        ferrs = _support_errors(fw[0], fw, corr0, cfg.alpha, cfg.compile)
+        ferrs = _support_errors(fw[0], fw, corr0 if cfg.feat_warp_trains_depth else corr_fw, cfg.alpha, cfg.compile)
         ferr = _select(ferrs, index0)
         out["feat_warp"] = (ferr * mask0).sum() / ferr.numel()
         out["contrastive"] = _contrastive(feats, corr0, index0, mask0, cfg, generator)

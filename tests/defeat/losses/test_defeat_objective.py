@@ -154,6 +154,28 @@ def test_feature_warp_can_leave_the_descriptors_to_the_contrastive_terms():
     assert all(g is None or g.abs().sum() == 0 for g in grads[False][2])
 
 
+def test_feature_warp_can_leave_depth_to_the_photometric_loss():
+    """feat_warp_trains_depth=False: L_F's gradient reaches the pose and the descriptors exactly as before,
+    the disparity gets none of it; the loss value is unchanged."""
+    grads = {}
+    for trains in (True, False):
+        images, disps, aa, tr, K, feats = _random_batch(seed=5)
+        cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, feat_warp_trains_depth=trains,
+                         contrastive_weight=0.0, photo_weight=0.0, smooth_weight=0.0)
+        out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0))
+        out["loss"].backward()
+        grads[trains] = (out["feat_warp"].detach(), disps[0].grad, tr.grad.clone(), aa.grad.clone(),
+                         [feats[k].grad.clone() for k in KEYS])
+    torch.testing.assert_close(grads[True][0], grads[False][0])
+    assert grads[True][1] is not None and grads[True][1].abs().sum() > 0
+    assert grads[False][1] is None or grads[False][1].abs().sum() == 0
+    for i in (2, 3):
+        assert grads[True][i].abs().sum() > 0
+        torch.testing.assert_close(grads[True][i], grads[False][i])
+    for a, b in zip(grads[True][4], grads[False][4]):
+        torch.testing.assert_close(a, b)
+
+
 def test_same_pixel_negative_appends_the_source_pixel_where_the_match_moved():
     from defeat.losses.objective import _with_same_pixel
     g = torch.Generator().manual_seed(1)
