@@ -185,6 +185,11 @@ class BackendConfig:
     merge_min_spread: float = 0.1  # ... the scale is fitted only if the closures spread over this fraction of the run
     merge_robust_param: float = 3.0  # ... closures' kernel width there (a right 6-dof closure is ~2.4 sigma off)
     merge_live_sigma_scale: float = 4.0  # ... the live run's edges loosened this much (night edges are overconfident)
+    # The final solve in Sim(3) where loop closures measured a change of unit (slam.backend.sim3_graph): a
+    # closure then corrects the scale the run drifted instead of bending the loop at it. Runs without a reference.
+    sim3_loops: bool = False
+    sim3_odometry_scale_sigma: float = 0.02  # ... log-scale change a tracking edge allows
+    sim3_loop_scale_sigma: float = 0.05      # ... log-scale error of a closure's measured scale
 
 
 @dataclass(frozen=True)

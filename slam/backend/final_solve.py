@@ -20,6 +20,7 @@ from ..schema import GlobalBAConfig, LocalBAConfig, RotationFactorConfig, TrackL
 from ..tracking import Tracker
 from . import frame_poses as fp
 from .run_graph import RunGraph
+from .sim3_graph import Sim3Options, solve_sim3
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +42,14 @@ def solve_run(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray) -> Final
         log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
         after = before
     after, merge_scale = merge_reference(tracker, bk, cfg, after)
+    units = None if merge_scale is not None or bk.ref_poses else sim3_units(tracker, bk, cfg, before)
+    if units is not None:
+        after = {k: units[k][0] for k in units}
+        units = {k: units[k][1] for k in units}
     s = 1.0 if merge_scale is None else merge_scale
-    frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s)) for r in tracker.results]
+    frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s * (units or {}).get(r.ref_kf, 1.0))) for r in tracker.results]
     graph_poses = np.stack(fp.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
-    live_after, final_stats = global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None)
+    live_after, final_stats = global_adjust(tracker, bk, cfg, K, after, merged=merge_scale is not None, units=units)
     if cfg["backend"]["rescale_non_keyframes"]:  # the segment factors already hold the merge's scale
         tracked = [(r.ref_kf, r.T_ref_cam) for r in tracker.results]
         segments = {k: kf.segment for k, kf in tracker.keyframes.items()}
@@ -52,12 +57,36 @@ def solve_run(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray) -> Final
         poses = np.stack(fp.interpolate_non_keyframes(before, live_after, tracked, scales))
     else:
         poses = np.stack(fp.interpolate_non_keyframes(before, live_after, frame_to_kf))
+    final_stats["sim3_units"] = None if units is None else [min(units.values()), max(units.values())]
     return FinalPoses(poses, graph_poses, live_after, merge_scale, final_stats)
 
 
-def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False
-                   ) -> tuple[dict[int, np.ndarray], dict]:
-    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after``.
+def sim3_units(tracker: Tracker, bk: RunGraph, cfg: dict, before: dict[int, np.ndarray]
+               ) -> Optional[dict[int, tuple[np.ndarray, float]]]:
+    """The run solved in Sim(3) from its tracked poses (``backend.sim3_loops``): ``kf_id -> (pose, unit)``
+    with the keyframes' depths moved to those units, or None (off, no closure with a scale, or gtsam failed)."""
+    b = cfg["backend"]
+    if not b["sim3_loops"]:
+        return None
+    opts = Sim3Options(float(b["sim3_odometry_scale_sigma"]), loop_scale_sigma=float(b["sim3_loop_scale_sigma"]))
+    try:
+        out = solve_sim3(bk.graph, before, opts)
+    except RuntimeError as e:
+        log.warning("Sim(3) solve failed (%s); keeping the SE(3) one", str(e).strip()[:200])
+        return None
+    if out is None:
+        return None
+    units = {k: s for k, (_, s) in out.items()}
+    tracker.store.rescale_depth(units)
+    log.info("Sim(3) solve over %d closures with a scale: keyframe units %.3f-%.3f", len(bk.graph.loop_scales()),
+             min(units.values()), max(units.values()))
+    return out
+
+
+def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False,
+                  units: Optional[dict[int, float]] = None) -> tuple[dict[int, np.ndarray], dict]:
+    """Final bundle adjustment of the live keyframes from the pose-graph solution ``after`` (``units``: each
+    keyframe's unit of length after a Sim(3) solve, which the graph's edges are converted by).
 
     Returns the live keyframe poses (the pose-graph ones if the adjustment is off, fails, or follows a
     session merge) and the statistics ``{"track_linking": ...,
@@ -83,7 +112,7 @@ def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, afte
         st = links.stats
         log.info("track linking: %d keyframe pairs, %d matches, %d conflicts, %.2f observations per track",
                  st["pairs"], st["matches"], st["conflicts"], st["mean_length"])
-    factors = bk.graph.relative_factors()
+    factors = bk.graph.relative_factors(units)
     rot = RotationFactorConfig(**cfg["rotation_factors"])
     if rot.enabled and gba.applies(len(live)):
         extra = rotation_factors(live, K, rot, tracker.hw, int(cfg["seed"]))

@@ -19,8 +19,8 @@ from typing import Optional
 
 import numpy as np
 
-from ..geometry_est import nearest_rotation, scaled_pose
-from .pose_graph import PoseGraph
+from ..geometry_est import nearest_rotation
+from .pose_graph import PoseGraph, scaled_edge
 
 
 @dataclass
@@ -93,14 +93,6 @@ def robust_similarity(live: list[np.ndarray], implied: list[np.ndarray], min_spr
             sim = fit_similarity([N for N, k in zip(live, keep) if k], [D for D, k in zip(implied, keep) if k],
                                  min_spread)
     return sim, keep
-
-
-def scaled_edge(T_i_j: np.ndarray, sigmas: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
-    """A relative pose and its sigmas in units ``s`` times larger: translation and its sigmas scale, rotation not."""
-    T = scaled_pose(T_i_j, s)
-    sig = np.array(sigmas, np.float64)
-    sig[3:] *= s
-    return T, sig
 
 
 @dataclass

@@ -8,11 +8,11 @@ between the query's keypoints and the candidate's keypoints lifted with its dept
 """
 from __future__ import annotations
 
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
-from slam.geometry_est import keypoint_depth, pose_pnp
+from slam.geometry_est import backproject, keypoint_depth, pose_pnp, transform
 from slam.types import FrameFeatures, Keyframe
 
 _BITS = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).astype(np.float32)  # (256, 8)
@@ -178,7 +178,7 @@ def backward_matches(live_ids: list[int], order: list[int], matched: dict[int, i
         live_ids: the live run's keyframe ids in time order.
         order: the reference's keyframe ids in time order.
         matched: ``live id -> reference id`` of the verified matches so far.
-        verify: ``verify(live_id, ref_id) -> (T_ref_live, n_inliers) or None``.
+        verify: ``verify(live_id, ref_id) -> (T_ref_live, n_inliers, ...) or None`` (:class:`Verified`).
         ahead, window: as in :func:`sequence_candidates` (here: behind).
 
     Returns:
@@ -196,8 +196,8 @@ def backward_matches(live_ids: list[int], order: list[int], matched: dict[int, i
         if not hits:
             gap += 1
             continue
-        c, (T, n_in) = max(hits, key=lambda h: h[1][1])
-        out.append((k, c, T, n_in))
+        c, r = max(hits, key=lambda h: h[1][1])
+        out.append((k, c, r[0], r[1]))
         last, gap = c, 0
     return out
 
@@ -219,9 +219,46 @@ def _match_depth(cf: FrameFeatures, kp: np.ndarray, idx: np.ndarray) -> np.ndarr
     return z
 
 
+class Verified(NamedTuple):
+    """A candidate that passed :func:`verify_candidate`."""
+
+    T_cand_query: np.ndarray   # (4, 4) float64, translation in the candidate's unit of length
+    n_inliers: int
+    scale: float               # the query's unit in the candidate's (:func:`closure_scale`); NaN: unknown
+
+
+# fewest inliers with a depth on both sides for a closure's relative scale
+MIN_SCALE_POINTS = 10
+
+
+def closure_scale(T_query_cand: np.ndarray, kp_c: np.ndarray, z_c: np.ndarray, z_q: np.ndarray, K_c: np.ndarray
+                  ) -> float:
+    """How long the query's unit of length is in the candidate's: the median over matched points of their
+    depth in the query camera as the candidate's depths and the closure put it, over the query's own depth.
+
+    Why: a monocular run's unit drifts, so a loop's two ends measure length differently; an SE(3) closure
+    cannot say so, a Sim(3) one needs this ratio (slam.backend.sim3_graph).
+
+    Args:
+        T_query_cand: (4, 4) candidate camera into query camera, candidate units.
+        kp_c: (P, 2) the candidate's matched keypoints (in ``K_c``'s pixels); z_c: (P,) their depth.
+        z_q: (P,) the query keypoints' own depths (NaN where unknown).
+    Returns:
+        the ratio, or NaN with fewer than ``MIN_SCALE_POINTS`` points of positive depth on both sides.
+    """
+    z_c, z_q = np.asarray(z_c, np.float64), np.asarray(z_q, np.float64)
+    ok = np.isfinite(z_c) & (z_c > 0) & np.isfinite(z_q) & (z_q > 0)
+    if ok.sum() < MIN_SCALE_POINTS:
+        return float("nan")
+    z = transform(T_query_cand, backproject(np.asarray(kp_c, np.float64)[ok], z_c[ok], K_c))[:, 2]
+    ratio = z / z_q[ok]
+    ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+    return float(np.median(ratio)) if len(ratio) >= MIN_SCALE_POINTS else float("nan")
+
+
 def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable] = None, min_inliers: int = 25,
                      ratio: float = 1.0, max_error_px: float = 6.0, min_inlier_ratio: float = 0.3,
-                     seed: int = 0) -> Optional[tuple[np.ndarray, int]]:
+                     seed: int = 0) -> Optional[Verified]:
     """Geometric check of a retrieved place: match keypoints, PnP RANSAC on the candidate's depth.
 
     Args:
@@ -236,7 +273,8 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
         seed: RANSAC seed.
 
     Returns:
-        ``(T_cand_query (4, 4) float64, n_inliers)`` or None when rejected.
+        :class:`Verified` (the relative pose, its inliers, and the relative scale where the query has
+        keypoint depths), or None when rejected.
     """
     qf, cf = query.feats, cand.feats
     if qf.kind != cf.kind:
@@ -265,4 +303,6 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
     n_in = int(inliers.sum())
     if n_in < min_inliers or n_in < min_inlier_ratio * len(pairs):
         return None
-    return np.linalg.inv(T_query_cand), n_in
+    z_q = np.full(len(pairs), np.nan) if qf.kp_depth is None else np.asarray(qf.kp_depth, np.float64)[pairs[:, 0]]
+    scale = closure_scale(T_query_cand, kp_c[inliers], depth[inliers], z_q[inliers], K_c)
+    return Verified(np.linalg.inv(T_query_cand), n_in, scale)

@@ -21,7 +21,7 @@ from typing import Iterable, Optional
 import gtsam
 import numpy as np
 
-from ..geometry_est import nearest_rotation
+from ..geometry_est import nearest_rotation, scaled_pose
 
 # Sigmas of a fixed keyframe's prior: small enough to pin it, large enough to keep the system well conditioned.
 FIXED_SIGMAS = np.full(6, 1e-5)
@@ -75,6 +75,14 @@ def noise_from_inliers(n_inliers: int, reproj_rmse_px: float, focal: float, dept
     return np.concatenate([np.full(3, ang), trans])
 
 
+def scaled_edge(T_i_j: np.ndarray, sigmas: np.ndarray, s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A relative pose and its sigmas in units ``s`` times larger: translation and its sigmas scale, rotation not."""
+    T = scaled_pose(T_i_j, s)
+    sig = np.array(sigmas, np.float64)
+    sig[3:] *= s
+    return T, sig
+
+
 def _robust(base: gtsam.noiseModel.Base, kernel: str, k: float) -> gtsam.noiseModel.Base:
     if kernel == "none":
         return base
@@ -120,6 +128,7 @@ class PoseGraph:
         self._has_prior = False
         self._counts = {"odometry": 0, "pose_prior": 0, "loop": 0, "cross_session": 0}
         self._edges: list[tuple] = []                  # (kind, i, j, Pose3, sigmas) of every relative factor
+        self._loop_scales: dict[tuple[int, int], float] = {}  # (i, j) -> j's unit in i's (slam.backend.sim3_graph)
 
     # ---------------------------------------------------------------- building
     def add_keyframe(self, kf_id: int, T_world_cam: np.ndarray, fixed: bool = False,
@@ -152,11 +161,24 @@ class PoseGraph:
         """PoseNet prior between keyframes (give it larger sigmas than tracking)."""
         self._between(i, j, T_i_j, sigmas, robust=False, kind="pose_prior")
 
-    def add_loop(self, i: int, j: int, T_i_j: np.ndarray, sigmas: np.ndarray, kind: str = "loop") -> None:
-        """Loop ("loop") or cross-session ("cross_session") closure under the robust kernel."""
+    def add_loop(self, i: int, j: int, T_i_j: np.ndarray, sigmas: np.ndarray, kind: str = "loop",
+                 scale: float = float("nan")) -> None:
+        """Loop ("loop") or cross-session ("cross_session") closure under the robust kernel.
+
+        ``scale``: j's unit of length in i's (slam.backend.place.closure_scale), kept for a Sim(3)
+        solve (:meth:`loop_scales`); the SE(3) graph ignores it. NaN: unknown.
+        """
         if kind not in ("loop", "cross_session"):
             raise ValueError(f"PoseGraph.add_loop: kind must be 'loop' or 'cross_session', got {kind!r}")
+        if np.isfinite(scale) and scale <= 0:
+            raise ValueError(f"PoseGraph.add_loop({i}, {j}): scale must be positive or NaN, got {scale}")
         self._between(i, j, T_i_j, sigmas, robust=True, kind=kind)
+        if np.isfinite(scale):
+            self._loop_scales[(int(i), int(j))] = float(scale)
+
+    def loop_scales(self) -> dict[tuple[int, int], float]:
+        """``(i, j) -> scale`` of the closures added with a known relative scale."""
+        return dict(self._loop_scales)
 
     def _between(self, i: int, j: int, T_i_j: np.ndarray, sigmas: np.ndarray, robust: bool, kind: str) -> None:
         for k in (i, j):
@@ -316,11 +338,18 @@ class PoseGraph:
         """Every relative edge as added: ``(kind, i, j, T_i_j (4, 4), sigmas (6,))``."""
         return [(kind, i, j, meas.matrix(), sig.copy()) for kind, i, j, meas, sig in self._edges]
 
-    def relative_factors(self) -> list[tuple[str, int, int, np.ndarray, gtsam.noiseModel.Base]]:
+    def relative_factors(self, units: Optional[dict[int, float]] = None
+                         ) -> list[tuple[str, int, int, np.ndarray, gtsam.noiseModel.Base]]:
         """Every relative-pose factor as ``(kind, i, j, T_i_j (4, 4), noise model)``, closures under
-        the graph's robust kernel: the pose graph's constraints, for a solver that adds its own."""
+        the graph's robust kernel: the pose graph's constraints, for a solver that adds its own.
+
+        ``units``: keyframe id -> the length of its unit in the world's (a Sim(3) solve); each edge's
+        translation was measured in its first keyframe's unit and is converted (1 where absent).
+        """
         out = []
         for kind, i, j, T, sig in self.edges():
+            if units is not None:
+                T, sig = scaled_edge(T, sig, units.get(i, 1.0))
             base = gtsam.noiseModel.Diagonal.Sigmas(sig)
             robust = kind in ("loop", "cross_session")
             out.append((kind, i, j, T, _robust(base, self.robust, self.robust_param) if robust else base))

@@ -58,7 +58,7 @@ class RunGraph:
         hit = self._closures(kf, self.ref_session, exclude=0)
         if not hit:
             return None
-        cand_id, T_cand_query, _, _ = hit[0]
+        cand_id, T_cand_query = hit[0][:2]
         return self.kfs[cand_id].T_world_cam @ T_cand_query
 
     def _guided(self, kf: Keyframe) -> list[tuple[int, float]]:
@@ -116,7 +116,7 @@ class RunGraph:
             log.debug("keyframe %d -> %d: score %.3f, %s", kf.kf_id, cand_id, score,
                       "rejected" if res is None else f"{res[1]} inliers")
             if res is not None:
-                out.append((cand_id, res[0], res[1], score))
+                out.append((cand_id, res.T_cand_query, res.n_inliers, score, res.scale))
         return out
 
     def add_keyframe(self, kf: Keyframe, soft_anchor: bool) -> None:
@@ -165,12 +165,12 @@ class RunGraph:
         cross = self._closures(kf, self.ref_session, exclude=0) if self.ref_session is not None else []
         cross = sorted(cross, key=lambda h: -h[2])  # retrieved and guided alike: the best-supported one
         for hits, kind in ((live[:1], "loop"), (cross[:1], "cross_session")):
-            for cand_id, T_cand_query, n_in, score in hits:
+            for cand_id, T_cand_query, n_in, score, scale in hits:
                 sig = self._closure_sigmas(cand_id, n_in)
                 if kind == "cross_session":
                     self.cross.append(CrossClosure(kf.kf_id, cand_id, T_cand_query, sig, n_in))
                 if kind == "loop" or not self.cfg["backend"]["session_merge"]:
-                    self.graph.add_loop(cand_id, kf.kf_id, T_cand_query, sig, kind=kind)
+                    self.graph.add_loop(cand_id, kf.kf_id, T_cand_query, sig, kind=kind, scale=scale)
                 log.info("keyframe %d: %s closure with keyframe %d (%d inliers, score %.2f)",
                          kf.kf_id, kind, cand_id, n_in, score)
         self._add_place(kf)

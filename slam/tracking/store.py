@@ -8,7 +8,7 @@ adjustments come back as data (:meth:`KeyframeStore.apply`), the session merge's
 """
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Iterator, Union
 
 import numpy as np
 
@@ -92,12 +92,15 @@ class KeyframeStore:
         """Adopt a bundle adjustment (slam.optim.adjustment): poses, keypoint depths, track outliers, intrinsics."""
         apply_to(adj, self.keyframes)
 
-    def rescale_depth(self, s: float) -> None:
-        """Keypoint depths and depth maps in another unit (``s`` times: the session merge's live -> reference)."""
-        if s == 1.0:
-            return
-        for kf in self.keyframes.values():
+    def rescale_depth(self, s: Union[float, dict[int, float]]) -> None:
+        """Keypoint depths and depth maps in another unit: ``s`` times (the session merge's live -> reference),
+        or per keyframe id (a Sim(3) solve's units; keyframes not named keep theirs)."""
+        per = s if isinstance(s, dict) else {k: float(s) for k in self.keyframes}
+        for k, f in per.items():
+            kf = self.keyframes.get(k)
+            if kf is None or f == 1.0:
+                continue
             if kf.feats.kp_depth is not None:
-                kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * s).astype(np.float32)
+                kf.feats.kp_depth = (np.asarray(kf.feats.kp_depth, np.float32) * f).astype(np.float32)
             if kf.feats.depth is not None:
-                kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * s).astype(np.float32)
+                kf.feats.depth = (np.asarray(kf.feats.depth, np.float32) * f).astype(np.float32)

@@ -130,7 +130,7 @@ def test_verify_recovers_relative_pose():
     query, cand, T_q_c = _two_view(seed=3)
     res = verify_candidate(query, cand, match, min_inliers=30)
     assert res is not None
-    T_c_q, n_in = res
+    T_c_q, n_in, _ = res
     err_t = np.linalg.norm(T_c_q[:3, 3] - np.linalg.inv(T_q_c)[:3, 3])
     err_r = np.degrees(Rotation.from_matrix(T_c_q[:3, :3] @ T_q_c[:3, :3]).magnitude())
     print(f"verification: {n_in} inliers, |dt| {err_t:.2e} m, |dR| {err_r:.2e} deg")
@@ -145,7 +145,7 @@ def test_verify_handles_different_intrinsics():
     rays = np.c_[kp, np.ones(len(kp))] @ np.linalg.inv(K).T
     query.feats.keypoints = (rays @ K2.T)[:, :2].astype(np.float32)
     query.K = K2
-    T_c_q, _ = verify_candidate(query, cand, match, min_inliers=30)
+    T_c_q = verify_candidate(query, cand, match, min_inliers=30).T_cand_query
     np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
 
 
@@ -159,7 +159,7 @@ def test_verify_matches_place_descriptors():
     assert verify_candidate(query, cand, match, min_inliers=30) is None
     query.feats.place_desc, cand.feats.place_desc = place_q, place_c.copy()
     cand.feats.descriptors = _unit(rng.normal(size=place_c.shape), 1).astype(np.float32)
-    T_c_q, n_in = verify_candidate(query, cand, match, min_inliers=30)
+    T_c_q, n_in, _ = verify_candidate(query, cand, match, min_inliers=30)
     assert n_in >= 140
     np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
     with pytest.raises(ValueError, match="place descriptors"):
@@ -183,7 +183,7 @@ def test_verify_prefers_keypoint_depth():
     np.testing.assert_allclose(z[known], true_z[known], rtol=1e-6)
     np.testing.assert_allclose(z[~known], 1.7 * true_z[~known], rtol=1e-5)
     cand.feats.kp_depth[::4] = true_z[::4]
-    T_c_q, _ = verify_candidate(query, cand, match, min_inliers=30)
+    T_c_q = verify_candidate(query, cand, match, min_inliers=30).T_cand_query
     np.testing.assert_allclose(T_c_q, np.linalg.inv(T_q_c), atol=1e-2)
 
 
@@ -256,3 +256,26 @@ def test_backward_matches_walk_back_from_each_match():
     got = backward_matches(list(range(12)), order, {8: truth[8]}, blind, ahead=3, window=2)
     assert [k for k, *_ in got] == [7, 6]
     assert backward_matches(list(range(5)), order, {}, verify, 3, 2) == []  # no match: nothing to walk from
+
+
+def test_verify_measures_the_query_unit_in_the_candidate_unit():
+    """A query whose own depths are in a unit 0.8 times the candidate's: the closure reports 1 / 0.8 (its
+    depth in the query camera, from the candidate's depths, over the query's own), a brute-force median."""
+    query, cand, T_q_c = _two_view(seed=11)
+    assert np.isnan(verify_candidate(query, cand, match, min_inliers=30).scale)  # no query depths: unknown
+    kp_c = cand.feats.keypoints.astype(np.float64)
+    z_c = cand.feats.depth[kp_c[:, 1].astype(int), kp_c[:, 0].astype(int)].astype(np.float64)
+    X_c = np.c_[kp_c, np.ones(len(kp_c))] @ np.linalg.inv(K).T * z_c[:, None]
+    z_true_q = (X_c @ T_q_c[:3, :3].T + T_q_c[:3, 3])[:, 2]
+    # the query keypoints are a permutation of the candidate's: put each one's depth in its own unit
+    q_of = {tuple(np.round(p, 3)): i for i, p in enumerate(query.feats.keypoints.astype(np.float64))}
+    uv = X_c @ T_q_c[:3, :3].T + T_q_c[:3, 3]
+    uv = (uv @ K.T)[:, :2] / (uv @ K.T)[:, 2:]
+    kp_depth = np.full(len(query.feats), np.nan, np.float32)
+    for c, p in enumerate(uv.astype(np.float32).astype(np.float64)):
+        kp_depth[q_of[tuple(np.round(p, 3))]] = 0.8 * z_true_q[c]
+    query.feats.kp_depth = kp_depth
+    got = verify_candidate(query, cand, match, min_inliers=30)
+    assert got.scale == pytest.approx(1 / 0.8, rel=1e-3)
+    query.feats.kp_depth = np.where(np.arange(len(kp_depth)) < 5, kp_depth, np.nan).astype(np.float32)
+    assert np.isnan(verify_candidate(query, cand, match, min_inliers=30).scale)  # too few points with a depth
