@@ -137,43 +137,35 @@ def test_perfect_geometry_gives_near_zero_photometric_loss():
     assert out["feat_warp"] < 5e-3  # measured 6.5e-4
 
 
+def _feat_warp_grads(seed: int, **switch) -> dict:
+    """L_F alone (other weights 0) and its gradients w.r.t. disparity, pose and descriptors."""
+    images, disps, aa, tr, K, feats = _random_batch(seed=seed)
+    cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, contrastive_weight=0.0, photo_weight=0.0,
+                     smooth_weight=0.0, **switch)
+    out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0))
+    out["loss"].backward()
+    zero = lambda g, like: torch.zeros_like(like) if g is None else g.clone()  # noqa: E731
+    return {"value": out["feat_warp"].detach(), "disp": zero(disps[0].grad, disps[0]),
+            "pose": torch.cat([aa.grad, tr.grad], 1), "feats": torch.stack([zero(feats[k].grad, feats[k]) for k in KEYS])}
+
+
 def test_feature_warp_can_leave_the_descriptors_to_the_contrastive_terms():
     """feat_warp_trains_features=False: L_F's gradient reaches depth and pose exactly as before, the
     descriptors get none of it (the contrastive term still trains them)."""
-    grads = {}
-    for trains in (True, False):
-        images, disps, aa, tr, K, feats = _random_batch(seed=3)
-        cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, feat_warp_trains_features=trains,
-                         contrastive_weight=0.0, photo_weight=0.0, smooth_weight=0.0)
-        out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0))
-        out["loss"].backward()
-        grads[trains] = (disps[0].grad.clone(), tr.grad.clone(), [feats[k].grad for k in KEYS])
-    torch.testing.assert_close(grads[True][0], grads[False][0])
-    torch.testing.assert_close(grads[True][1], grads[False][1])
-    assert all(g is not None and g.abs().sum() > 0 for g in grads[True][2])
-    assert all(g is None or g.abs().sum() == 0 for g in grads[False][2])
+    on, off = (_feat_warp_grads(3, feat_warp_trains_features=t) for t in (True, False))
+    for k in ("value", "disp", "pose"):
+        torch.testing.assert_close(on[k], off[k])
+    assert on["feats"].abs().sum() > 0 and off["feats"].abs().sum() == 0
 
 
 def test_feature_warp_can_leave_depth_to_the_photometric_loss():
     """feat_warp_trains_depth=False: L_F's gradient reaches the pose and the descriptors exactly as before,
     the disparity gets none of it; the loss value is unchanged."""
-    grads = {}
-    for trains in (True, False):
-        images, disps, aa, tr, K, feats = _random_batch(seed=5)
-        cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, feat_warp_trains_depth=trains,
-                         contrastive_weight=0.0, photo_weight=0.0, smooth_weight=0.0)
-        out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0))
-        out["loss"].backward()
-        grads[trains] = (out["feat_warp"].detach(), disps[0].grad, tr.grad.clone(), aa.grad.clone(),
-                         [feats[k].grad.clone() for k in KEYS])
-    torch.testing.assert_close(grads[True][0], grads[False][0])
-    assert grads[True][1] is not None and grads[True][1].abs().sum() > 0
-    assert grads[False][1] is None or grads[False][1].abs().sum() == 0
-    for i in (2, 3):
-        assert grads[True][i].abs().sum() > 0
-        torch.testing.assert_close(grads[True][i], grads[False][i])
-    for a, b in zip(grads[True][4], grads[False][4]):
-        torch.testing.assert_close(a, b)
+    on, off = (_feat_warp_grads(5, feat_warp_trains_depth=t) for t in (True, False))
+    for k in ("value", "pose", "feats"):
+        assert on[k].abs().sum() > 0
+        torch.testing.assert_close(on[k], off[k])
+    assert on["disp"].abs().sum() > 0 and off["disp"].abs().sum() == 0
 
 
 def test_same_pixel_negative_appends_the_source_pixel_where_the_match_moved():
