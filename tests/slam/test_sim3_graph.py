@@ -109,3 +109,33 @@ def test_sim3_consistent_graph_stays_put():
         np.testing.assert_allclose(T, truth[k], atol=1e-6)
         assert s == pytest.approx(1.0, abs=1e-6)
     assert isinstance(to_sim3(np.eye(4), 1.0), gtsam.Similarity3)
+
+
+def test_final_solve_moves_depths_and_edges_to_the_solved_units():
+    """slam.backend.final_solve.sim3_units on the drifting loop: each keyframe's depths are multiplied by its
+    solved unit, and the graph's edges handed to the final adjustment are converted by their first keyframe's."""
+    from types import SimpleNamespace
+
+    from slam.backend.final_solve import sim3_units
+    from slam.config import load_config
+    from slam.tracking.store import KeyframeStore
+    from slam.types import FrameFeatures
+
+    truth, dead, g = _drifting_loop()
+    store = KeyframeStore(np.eye(3))
+    for k, T in dead.items():
+        feats = FrameFeatures(np.zeros((3, 2), np.float32), np.zeros((3, 4), np.float32),
+                              kp_depth=np.array([1.0, 2.0, np.nan], np.float32), depth=np.ones((2, 2), np.float32))
+        store.add(k, np.zeros((2, 2, 3), np.uint8), feats, T, 0.0, 0)
+    cfg = load_config()
+    assert sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead) is None  # off by default
+    cfg["backend"]["sim3_loops"] = True
+    out = sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead)
+    units = {k: s for k, (_, s) in out.items()}
+    assert units[len(units) - 1] < 0.7
+    for k, kf in store.keyframes.items():
+        np.testing.assert_allclose(kf.feats.kp_depth, np.array([1.0, 2.0, np.nan]) * units[k], rtol=1e-6)
+        np.testing.assert_allclose(kf.feats.depth, units[k], rtol=1e-6)
+    for (kind, i, j, T, _), (_, _, _, T_u, _) in zip(g.relative_factors(), g.relative_factors(units)):
+        np.testing.assert_allclose(T_u[:3, 3], units[i] * T[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(T_u[:3, :3], T[:3, :3], atol=1e-12)
