@@ -124,6 +124,7 @@ BOUNDS: dict[str, Check] = {
     "backend.merge_live_sigma_scale": POS,
     "backend.sim3_odometry_scale_sigma": POS,
     "backend.sim3_loop_scale_sigma": POS,
+    "backend.sim3_prior_scale_sigma": POS,
     "place.exclude_recent": COUNT0,
     "place.top_k": COUNT,
     "place.min_score": _num(lambda v: -1 <= v <= 1, "a number in [-1, 1] (cosine similarity)"),

@@ -190,6 +190,7 @@ class BackendConfig:
     sim3_loops: bool = False
     sim3_odometry_scale_sigma: float = 0.02  # ... log-scale change a tracking edge allows
     sim3_loop_scale_sigma: float = 0.05      # ... log-scale error of a closure's measured scale
+    sim3_prior_scale_sigma: float = 1.0      # ... log-scale change a prior edge allows (PoseNet's unit is its own)
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,8 @@ def sim3_units(tracker: Tracker, bk: RunGraph, cfg: dict, before: dict[int, np.n
     b = cfg["backend"]
     if not b["sim3_loops"]:
         return None
-    opts = Sim3Options(float(b["sim3_odometry_scale_sigma"]), loop_scale_sigma=float(b["sim3_loop_scale_sigma"]))
+    opts = Sim3Options(float(b["sim3_odometry_scale_sigma"]), float(b["sim3_prior_scale_sigma"]),
+                       float(b["sim3_loop_scale_sigma"]))
     try:
         out = solve_sim3(bk.graph, before, opts)
     except RuntimeError as e:

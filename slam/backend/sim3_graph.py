@@ -31,7 +31,7 @@ class Sim3Options:
     """The config's ``backend.sim3_*`` (slam.schema)."""
 
     odometry_scale_sigma: float = BackendConfig.sim3_odometry_scale_sigma  # log-scale change per tracking edge
-    prior_scale_sigma: float = 1.0       # PoseNet priors are in the network's unit: they barely hold the scale
+    prior_scale_sigma: float = BackendConfig.sim3_prior_scale_sigma        # the same for prior edges
     loop_scale_sigma: float = BackendConfig.sim3_loop_scale_sigma          # log of a closure's measured scale
     robust_param: float = 3.0            # Huber width of the closures (whitened units)
 
