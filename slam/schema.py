@@ -186,11 +186,13 @@ class BackendConfig:
     merge_robust_param: float = 3.0  # ... closures' kernel width there (a right 6-dof closure is ~2.4 sigma off)
     merge_live_sigma_scale: float = 4.0  # ... the live run's edges loosened this much (night edges are overconfident)
     # The final solve in Sim(3) where loop closures measured a change of unit (slam.backend.sim3_graph): a
-    # closure then corrects the scale the run drifted instead of bending the loop at it. Runs without a reference.
-    sim3_loops: bool = False
+    # closure then corrects the scale the run drifted instead of bending the loop at it (docs/experiments.md,
+    # "Sim(3) loop closures"). Runs without a reference; a run without such a closure is solved in SE(3).
+    sim3_loops: bool = True
     sim3_odometry_scale_sigma: float = 0.02  # ... log-scale change a tracking edge allows
     sim3_loop_scale_sigma: float = 0.05      # ... log-scale error of a closure's measured scale
-    sim3_prior_scale_sigma: float = 1.0      # ... log-scale change a prior edge allows (PoseNet's unit is its own)
+    # ... and a prior edge (across a tracking loss): looser than tracking, but at 1.0 a segment's unit floated
+    sim3_prior_scale_sigma: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -127,9 +127,9 @@ def test_final_solve_moves_depths_and_edges_to_the_solved_units():
         feats = FrameFeatures(np.zeros((3, 2), np.float32), np.zeros((3, 4), np.float32),
                               kp_depth=np.array([1.0, 2.0, np.nan], np.float32), depth=np.ones((2, 2), np.float32))
         store.add(k, np.zeros((2, 2, 3), np.uint8), feats, T, 0.0, 0)
+    cfg = load_config(overrides=["backend.sim3_loops=false"])
+    assert sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead) is None  # switched off
     cfg = load_config()
-    assert sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead) is None  # off by default
-    cfg["backend"]["sim3_loops"] = True
     out = sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead)
     units = {k: s for k, (_, s) in out.items()}
     assert units[len(units) - 1] < 0.7
