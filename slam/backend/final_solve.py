@@ -36,16 +36,16 @@ class FinalPoses(NamedTuple):
 def solve_run(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray) -> FinalPoses:
     """Solve the run's pose graph, merge it into the reference if there is one, adjust, and place every frame."""
     before = {k: kf.T_world_cam.copy() for k, kf in tracker.keyframes.items()}
-    try:
-        after = bk.graph.optimize()
-    except RuntimeError as e:
-        log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
-        after = before
-    after, merge_scale = merge_reference(tracker, bk, cfg, after)
-    units = None if merge_scale is not None or bk.ref_poses else sim3_units(tracker, bk, cfg, before)
-    if units is not None:
-        after = {k: units[k][0] for k in units}
-        units = {k: units[k][1] for k in units}
+    # a run with a reference is merged by its own Sim(3) (merge_reference); the others try the Sim(3) solve first
+    after, units = (None, None) if bk.ref_poses else sim3_units(tracker, bk, cfg, before)
+    merge_scale = None
+    if after is None:
+        try:
+            after = bk.graph.optimize()
+        except RuntimeError as e:
+            log.warning("final pose-graph solve failed (%s); keeping the tracked keyframe poses", str(e).strip()[:200])
+            after = before
+        after, merge_scale = merge_reference(tracker, bk, cfg, after)
     s = 1.0 if merge_scale is None else merge_scale
     frame_to_kf = [(r.ref_kf, scaled_pose(r.T_ref_cam, s * (units or {}).get(r.ref_kf, 1.0))) for r in tracker.results]
     graph_poses = np.stack(fp.interpolate_non_keyframes(before, {k: after[k] for k in tracker.keyframes}, frame_to_kf))
@@ -62,26 +62,27 @@ def solve_run(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray) -> Final
 
 
 def sim3_units(tracker: Tracker, bk: RunGraph, cfg: dict, before: dict[int, np.ndarray]
-               ) -> Optional[dict[int, tuple[np.ndarray, float]]]:
-    """The run solved in Sim(3) from its tracked poses (``backend.sim3_loops``): ``kf_id -> (pose, unit)``
-    with the keyframes' depths moved to those units, or None (off, no closure with a scale, or gtsam failed)."""
+               ) -> tuple[Optional[dict[int, np.ndarray]], Optional[dict[int, float]]]:
+    """The run solved in Sim(3) from its tracked poses (``backend.sim3_loops``): the keyframes' poses and
+    units, with their depths moved to those units; (None, None) when off, when no closure measured a scale, or
+    when gtsam failed (the caller solves in SE(3))."""
     b = cfg["backend"]
     if not b["sim3_loops"]:
-        return None
+        return None, None
     opts = Sim3Options(float(b["sim3_odometry_scale_sigma"]), float(b["sim3_prior_scale_sigma"]),
                        float(b["sim3_loop_scale_sigma"]))
     try:
         out = solve_sim3(bk.graph, before, opts)
     except RuntimeError as e:
-        log.warning("Sim(3) solve failed (%s); keeping the SE(3) one", str(e).strip()[:200])
-        return None
+        log.warning("Sim(3) solve failed (%s); solving in SE(3)", str(e).strip()[:200])
+        return None, None
     if out is None:
-        return None
+        return None, None
     units = {k: s for k, (_, s) in out.items()}
     tracker.store.rescale_depth(units)
     log.info("Sim(3) solve over %d closures with a scale: keyframe units %.3f-%.3f", len(bk.graph.loop_scales()),
              min(units.values()), max(units.values()))
-    return out
+    return {k: T for k, (T, _) in out.items()}, units
 
 
 def global_adjust(tracker: Tracker, bk: RunGraph, cfg: dict, K: np.ndarray, after: dict, merged: bool = False,

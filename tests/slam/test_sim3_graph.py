@@ -128,10 +128,10 @@ def test_final_solve_moves_depths_and_edges_to_the_solved_units():
                               kp_depth=np.array([1.0, 2.0, np.nan], np.float32), depth=np.ones((2, 2), np.float32))
         store.add(k, np.zeros((2, 2, 3), np.uint8), feats, T, 0.0, 0)
     cfg = load_config(overrides=["backend.sim3_loops=false"])
-    assert sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead) is None  # switched off
+    assert sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead) == (None, None)  # off
     cfg = load_config()
-    out = sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead)
-    units = {k: s for k, (_, s) in out.items()}
+    poses, units = sim3_units(SimpleNamespace(store=store), SimpleNamespace(graph=g), cfg, dead)
+    assert set(poses) == set(units) == set(dead)
     assert units[len(units) - 1] < 0.7
     for k, kf in store.keyframes.items():
         np.testing.assert_allclose(kf.feats.kp_depth, np.array([1.0, 2.0, np.nan]) * units[k], rtol=1e-6)
