@@ -1,16 +1,17 @@
-"""Robust two-view pose: PnP on the reference's depth and the essential matrix, via pycolmap.
+"""Robust two-view pose: PnP on the reference's depth and the essential matrix (pycolmap or OpenCV's MAGSAC++).
 
 Conventions: ``T_cur_ref`` maps points of the reference camera into the current camera.
 pycolmap 4.2 estimators return dicts (or None) and take ``max_error`` in pixels.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, get_args
 
+import cv2
 import numpy as np
 import pycolmap
 
-from .schema import TrackerConfig
+from .schema import EssentialSolver, TrackerConfig
 
 
 def colmap_camera(K: np.ndarray, hw: tuple[int, int]) -> pycolmap.Camera:
@@ -48,6 +49,7 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # 20000 samples find a 20 %-inlier model with 99.8 % chance, and left the classical runs unchanged;
 # 5000 did not (docs/experiments.md).
 RANSAC_MAX_TRIALS = TrackerConfig().ransac_max_trials
+ESSENTIAL_CONFIDENCE = 0.9999   # pycolmap's default, so the two solvers aim at the same certainty
 
 
 def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -198,10 +200,54 @@ def parallax_deg(T_cur_ref: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((r1 * r2).sum(1), -1.0, 1.0)))
 
 
+ESSENTIAL_SOLVERS = get_args(EssentialSolver)
+
+
+def _essential_colmap(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, max_error_px: float,
+                      hw: tuple[int, int], seed: int, max_trials: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """pycolmap's LO-RANSAC 5-point solver: (T_cur_ref with a unit translation, inlier mask) or None."""
+    cam = colmap_camera(K, hw)
+    opts = pycolmap.RANSACOptions()
+    opts.max_error = float(max_error_px)
+    opts.random_seed = int(seed)
+    opts.min_num_trials = 100
+    opts.max_num_trials = int(max_trials)
+    res = pycolmap.estimate_essential_matrix(kp_ref, kp_cur, cam, cam, opts)
+    if res is None:
+        return None
+    return _rigid_to_matrix(res["cam2_from_cam1"]), np.asarray(res["inlier_mask"], bool).copy()
+
+
+def _essential_magsac(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, max_error_px: float, seed: int,
+                      max_trials: int) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """OpenCV's USAC with the MAGSAC++ score, sigma-consensus local optimisation and polishing.
+
+    Why: at the learned front end's night inlier ratios (0.25-0.45) pycolmap's stopping rule runs thousands
+    of samples a frame; MAGSAC++ scores a model by a marginal over noise scales and stops far earlier for
+    as good a model (docs/experiments.md). The inliers are the matches within ``max_error_px`` of the
+    recovered pose's epipolar geometry (Sampson distance, pixels), so they mean what colmap's do.
+    """
+    p = cv2.UsacParams()
+    p.randomGeneratorState = int(seed)
+    p.threshold, p.confidence, p.maxIterations = float(max_error_px), ESSENTIAL_CONFIDENCE, int(max_trials)
+    p.score, p.loMethod, p.final_polisher = cv2.SCORE_METHOD_MAGSAC, cv2.LOCAL_OPTIM_SIGMA, cv2.MAGSAC
+    no_dist = np.zeros(5)
+    try:
+        E, mask = cv2.findEssentialMat(kp_ref, kp_cur, K, K, no_dist, no_dist, p)
+    except cv2.error:  # degenerate configurations give no model
+        return None
+    if E is None or E.shape != (3, 3) or mask is None:
+        return None
+    _, R, t, _ = cv2.recoverPose(E, kp_ref, kp_cur, K, mask=mask.copy())
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t[:, 0]
+    return T, sampson_distance(T, kp_ref, kp_cur, K) < max_error_px
+
+
 def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_ref: Optional[np.ndarray] = None,
                    max_error_px: float = 1.0, hw: Optional[tuple[int, int]] = None, min_inliers: int = 12,
-                   seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS
-                   ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+                   seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS,
+                   solver: EssentialSolver = "colmap") -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Relative pose from the essential matrix; translation scaled by the reference depth.
 
     The essential matrix fixes translation only up to scale. The inliers are triangulated with
@@ -216,26 +262,25 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
         max_error_px: RANSAC threshold (pixels).
         min_parallax_deg: points triangulated with less parallax do not vote on the scale.
         max_trials: RANSAC gives up after this many samples (see ``RANSAC_MAX_TRIALS``).
+        solver: "colmap" (pycolmap's LO-RANSAC) or "magsac" (OpenCV's MAGSAC++, :func:`_essential_magsac`).
 
     Returns:
         (T_cur_ref (4, 4), inlier mask (N,)) or None (too few inliers, or no usable scale).
     """
+    if solver not in ESSENTIAL_SOLVERS:
+        raise ValueError(f"unknown essential-matrix solver {solver!r}; expected one of {ESSENTIAL_SOLVERS}")
     kp_ref = np.asarray(kp_ref, np.float64).reshape(-1, 2)
     kp_cur = np.asarray(kp_cur, np.float64).reshape(-1, 2)
     if kp_ref.shape[0] < max(8, min_inliers):
         return None
-    hw = hw or (int(round(2 * K[1, 2] + 1)), int(round(2 * K[0, 2] + 1)))
-    cam = colmap_camera(K, hw)
-    opts = pycolmap.RANSACOptions()
-    opts.max_error = float(max_error_px)
-    opts.random_seed = int(seed)
-    opts.min_num_trials = 100
-    opts.max_num_trials = int(max_trials)
-    res = pycolmap.estimate_essential_matrix(kp_ref, kp_cur, cam, cam, opts)
-    if res is None or int(res["num_inliers"]) < min_inliers:
+    if solver == "magsac":
+        res = _essential_magsac(kp_ref, kp_cur, K, max_error_px, seed, max_trials)
+    else:
+        hw = hw or (int(round(2 * K[1, 2] + 1)), int(round(2 * K[0, 2] + 1)))
+        res = _essential_colmap(kp_ref, kp_cur, K, max_error_px, hw, seed, max_trials)
+    if res is None or int(res[1].sum()) < min_inliers:
         return None
-    inl = np.asarray(res["inlier_mask"], bool).copy()
-    T = _rigid_to_matrix(res["cam2_from_cam1"])
+    T, inl = res
     if depth_ref is None:
         return T, inl
     z = keypoint_depth(depth_ref, kp_ref)

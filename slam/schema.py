@@ -12,6 +12,7 @@ from typing import Literal, Optional, get_args
 
 # The front ends slam.frontend.build.build_source can build.
 FrontendKind = Literal["defeat", "orb", "sift", "xfeat"]
+EssentialSolver = Literal["colmap", "magsac"]
 FRONTEND_KINDS: tuple[str, ...] = get_args(FrontendKind)
 Sigmas = tuple[float, float, float, float, float, float]   # rotation (rad) x3, translation (m) x3
 
@@ -86,6 +87,8 @@ class TrackerConfig:
     densify_min_deg: float = 2.0   # monocular: tracked frames triangulate the keyframe's depth-less matches
     # Essential-matrix RANSAC samples at most (pycolmap's default, 100000, is too slow per frame).
     ransac_max_trials: int = 20000
+    # "colmap": pycolmap's LO-RANSAC; "magsac": OpenCV's MAGSAC++ (slam.geometry_est.pose_essential)
+    essential_solver: EssentialSolver = "colmap"
     max_rotation_change_deg: float = 10.0  # a pose this far in rotation from the prior's is rejected
 
 

@@ -117,7 +117,7 @@ class PoseEstimator:
         """``pose_essential`` with this camera, threshold, seed and RANSAC budget."""
         c = self.cfg
         return pose_essential(kp_r, kp_c, self.K, depth_ref, c.essential_max_error, self.hw, min_inliers, self.seed,
-                              max_trials=c.ransac_max_trials)
+                              max_trials=c.ransac_max_trials, solver=c.essential_solver)
 
     def plausible(self, est: Optional[tuple], T_prior: Optional[np.ndarray], what: str) -> Optional[tuple]:
         """``est`` = (T_cur_ref, inliers, ...) unless its rotation is ``max_rotation_change_deg`` from the prior's.

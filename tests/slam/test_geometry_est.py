@@ -1,5 +1,6 @@
 """PnP and essential-matrix pose on a synthetic two-view scene with a known pose."""
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from slam.geometry_est import (backproject, pose_essential, pose_pnp, project, sample_map, transform,
@@ -52,20 +53,34 @@ def test_pnp_with_dense_depth_map_sampled_subpixel():
     assert ang < 1e-3 and dt < 1e-4 and inl.all()
 
 
-def test_essential_scale_from_depth():
+@pytest.mark.parametrize("solver", ["colmap", "magsac"])
+def test_essential_scale_from_depth(solver):
     T, kp_ref, z, kp_cur, bad = _scene(seed=2)
-    out = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW)
+    out = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, solver=solver)
     assert out is not None
     T_est, inl = out
     ang, dt = _pose_err(T, T_est)
     assert ang < 0.2 and dt < 0.03  # scale from the depths: metric translation back
-    unit, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=None, hw=HW)
+    # an outlier may fall inside the 1 px epipolar band by chance, so a few are "inliers" of the true model
+    assert (inl & bad).sum() <= 0.1 * bad.sum() and inl[~bad].mean() > 0.9
+    unit, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=None, hw=HW, solver=solver)
     assert abs(np.linalg.norm(unit[:3, 3]) - 1.0) < 1e-9
     cosang = unit[:3, 3] @ T[:3, 3] / np.linalg.norm(T[:3, 3])
     assert cosang > 0.999
     # the sample cap: the minimum number of samples still finds this scene's model (20 % outliers)
-    capped, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, max_trials=100)
+    capped, _ = pose_essential(kp_ref, kp_cur, K, depth_ref=z, max_error_px=1.0, hw=HW, max_trials=100,
+                               solver=solver)
     assert max(_pose_err(T, capped)) < 0.2
+
+
+def test_magsac_essential_is_deterministic_and_rejects_unknown_solver():
+    """The same seed gives the same pose and inliers (runs are reproducible); a typo is an error, not colmap."""
+    _, kp_ref, z, kp_cur, _ = _scene(seed=4, outliers=0.5)
+    a = pose_essential(kp_ref, kp_cur, K, depth_ref=z, hw=HW, solver="magsac", seed=3)
+    b = pose_essential(kp_ref, kp_cur, K, depth_ref=z, hw=HW, solver="magsac", seed=3)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    with pytest.raises(ValueError, match="solver"):
+        pose_essential(kp_ref, kp_cur, K, depth_ref=z, hw=HW, solver="ransac")
 
 
 def test_triangulate_matches_known_points():
