@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from . import __version__
-from .config import ConfigError, diff_sections, validate
+from .config import DEFAULTS, ConfigError, diff_sections, validate
 
 FORMAT = "defeat-slam-checkpoint/1"
 
@@ -101,8 +101,11 @@ def require_resumable(ckpt: dict, path: str | Path) -> None:
 
 
 def check_compatible(ckpt_cfg: dict, cfg: dict, path: str | Path) -> None:
-    """Stop with the differing keys when a checkpoint's networks differ from the requested ones."""
-    diffs = diff_sections(ckpt_cfg, cfg, "model")
+    """Stop with the differing keys when a checkpoint's networks differ from the requested ones.
+
+    A model key the checkpoint's config lacks (added to the schema after it was written) counts as its default,
+    which builds the networks the checkpoint was trained with."""
+    diffs = diff_sections({"model": {**DEFAULTS["model"], **ckpt_cfg["model"]}}, cfg, "model")
     if diffs:
         raise IncompatibleCheckpoint(f"{path} was trained with a different network config: " + "; ".join(diffs))
 

@@ -44,6 +44,7 @@ class ModelConfig:
     feat_width: int = 32
     feat_dims: int = 32
     feat_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)  # residual blocks per FeatNet stage (official layout)
+    feat_local: bool = False   # FeatNet's full-resolution branch on the contrast-normalised image (not official)
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
     use_features: bool = True

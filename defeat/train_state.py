@@ -4,6 +4,12 @@
     python -m defeat.train_state unpack --state train_state/defeat.pt --run runs/defeat
     python -m defeat.train --config configs/train/defeat.yaml --out runs/defeat --resume
     python -m defeat.train_state ablate --checkpoint runs/defeat/checkpoints/step_0001400.pt --run runs/defeat_nofeat
+    python -m defeat.train_state grow --checkpoint runs/defeat/checkpoints/last.pt --run runs/local \
+        --set model.feat_local=true
+
+``grow`` continues a run with networks that have more parts (``--set model.feat_local=true``): every trained
+weight and its Adam moments as they were, the new parameters at their initialisation (FeatNet's local branch
+starts at zero, so the grown model computes what the checkpoint did), the step and schedule unchanged.
 
 ``ablate`` branches the "no feat" ablation off the full model: the same checkpoint without FeatNet (its
 weights and Adam moments), ``model.use_features`` false. Until ``loss.feat_warp_warmup`` no feature term
@@ -82,34 +88,66 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
 FEAT = "nets.feat."
 
 
-def without_features(ck: dict) -> dict:
-    """The training checkpoint ``ck`` of the full model as one of the same model without FeatNet."""
+def _trainable(cfg: dict) -> list[str]:
+    """Names of the model's trainable parameters, in the optimiser's order."""
     from .model import DeFeatModel
 
+    return [n for n, p in DeFeatModel(cfg).named_parameters() if p.requires_grad]
+
+
+def _optimizer_by_name(opt: dict, old: list[str], new: list[str]) -> dict:
+    """Adam's state of the parameters ``old`` (the optimiser's order) re-indexed for the parameters ``new``;
+    those of ``new`` not in ``old`` start without state (a fresh Adam for them)."""
+    if len(opt["param_groups"]) != 1 or len(opt["param_groups"][0]["params"]) != len(old):
+        raise CheckpointError("the optimiser state does not match the model's parameters")
+    index = {n: i for i, n in enumerate(old)}
+    state = {j: opt["state"][index[n]] for j, n in enumerate(new) if n in index and index[n] in opt["state"]}
+    return {"state": state, "param_groups": [{**opt["param_groups"][0], "params": list(range(len(new)))}]}
+
+
+def without_features(ck: dict) -> dict:
+    """The training checkpoint ``ck`` of the full model as one of the same model without FeatNet."""
     cfg = ck["config"]
     if not cfg["model"]["use_features"]:
         raise CheckpointError("the checkpoint has no FeatNet already (model.use_features: false)")
     if ck["step"] > cfg["loss"]["feat_warp_warmup"]:
         raise CheckpointError(f"step {ck['step']} is past loss.feat_warp_warmup ({cfg['loss']['feat_warp_warmup']}): "
                               "the feature-warp loss has already trained DispNet and PoseNet; branch from an earlier one")
-    names = [n for n, p in DeFeatModel(cfg).named_parameters() if p.requires_grad]  # the optimiser's order
-    keep = [i for i, n in enumerate(names) if not n.startswith(FEAT)]
-    opt = ck["optimizer"]
-    if len(opt["param_groups"]) != 1 or len(opt["param_groups"][0]["params"]) != len(names):
-        raise CheckpointError("the optimiser state does not match the model's parameters")
-    state = {new: opt["state"][old] for new, old in enumerate(keep) if old in opt["state"]}
-    groups = [{**opt["param_groups"][0], "params": list(range(len(keep)))}]
+    names = _trainable(cfg)
+    optimizer = _optimizer_by_name(ck["optimizer"], names, [n for n in names if not n.startswith(FEAT)])
     model = {k: v for k, v in ck["model"].items() if not k.startswith(FEAT)}
     config = {**cfg, "model": {**cfg["model"], "use_features": False}}
-    return {**ck, "config": config, "model": model, "optimizer": {"state": state, "param_groups": groups}}
+    return {**ck, "config": config, "model": model, "optimizer": optimizer}
 
 
-def ablate(checkpoint: Path, run: Path) -> dict:
-    """Start the no-feat run folder ``run`` from the full model's training ``checkpoint``."""
+def grown(ck: dict, model_keys: dict) -> dict:
+    """The training checkpoint ``ck`` under the model keys ``model_keys``, which may only add parameters."""
+    import dataclasses
+
+    from .config import ModelConfig
+    from .model import DeFeatModel
+
+    known = {f.name for f in dataclasses.fields(ModelConfig)}
+    bad = sorted(set(model_keys) - known)
+    if bad:
+        raise CheckpointError(f"unknown model keys {bad}; expected some of {sorted(known)}")
+    cfg = ck["config"]
+    config = {**cfg, "model": {**cfg["model"], **model_keys}}
+    torch.manual_seed(int(cfg["seed"]))  # the new parameters' initialisation is reproducible
+    state = DeFeatModel(config).state_dict()
+    for k, v in ck["model"].items():
+        if k not in state or state[k].shape != v.shape:
+            raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
+        state[k] = v
+    optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), _trainable(config))
+    return {**ck, "config": config, "model": state, "optimizer": optimizer}
+
+
+def _branch(ck: dict, checkpoint: Path, run: Path) -> dict:
+    """Write ``ck`` as the new run folder ``run``'s last checkpoint, with the log of ``checkpoint``'s run to its step."""
     last = run / "checkpoints" / "last.pt"
     if last.exists():
-        raise CheckpointError(f"{last} exists: ablate starts a new run folder")
-    ck = without_features(load_checkpoint(checkpoint))
+        raise CheckpointError(f"{last} exists: a branch starts a new run folder")
     last.parent.mkdir(parents=True, exist_ok=True)
     save_atomic(ck, last)
     src = checkpoint.parent.parent / "metrics.jsonl"
@@ -119,6 +157,33 @@ def ablate(checkpoint: Path, run: Path) -> dict:
         lines = [x for x in src.read_text().splitlines() if x.strip() and json.loads(x).get("step", 0) <= ck["step"]]
         (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
     return {"step": ck["step"]}
+
+
+def ablate(checkpoint: Path, run: Path) -> dict:
+    """Start the no-feat run folder ``run`` from the full model's training ``checkpoint``."""
+    if (run / "checkpoints" / "last.pt").exists():
+        raise CheckpointError(f"{run / 'checkpoints' / 'last.pt'} exists: ablate starts a new run folder")
+    return _branch(without_features(load_checkpoint(checkpoint)), checkpoint, run)
+
+
+def grow(checkpoint: Path, run: Path, model_keys: dict) -> dict:
+    """Start the run folder ``run`` from the training ``checkpoint`` with the networks of ``model_keys``."""
+    if (run / "checkpoints" / "last.pt").exists():
+        raise CheckpointError(f"{run / 'checkpoints' / 'last.pt'} exists: grow starts a new run folder")
+    return _branch(grown(load_checkpoint(checkpoint), model_keys), checkpoint, run)
+
+
+def _model_keys(items: list[str]) -> dict:
+    """``model.KEY=VALUE`` items -> {KEY: VALUE} (values as YAML)."""
+    import yaml
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.startswith("model."):
+            raise CheckpointError(f"--set {item!r}: expected model.KEY=VALUE")
+        out[key[len("model."):]] = yaml.safe_load(value)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,11 +201,20 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("ablate", help="full-model training checkpoint -> no-feat run folder branched from it")
     c.add_argument("--checkpoint", required=True)
     c.add_argument("--run", required=True)
+    g = sub.add_parser("grow", help="training checkpoint -> run folder whose networks have more parts")
+    g.add_argument("--checkpoint", required=True)
+    g.add_argument("--run", required=True)
+    g.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE", required=True)
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
             info = pack(Path(args.run), Path(args.out), args.moments)
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
+        elif args.cmd == "grow":
+            keys = _model_keys(args.set)
+            info = grow(Path(args.checkpoint), Path(args.run), keys)
+            sets = " ".join(f"--set model.{k}={v}" for k, v in keys.items())
+            print(f"{args.run}: grown at step {info['step']}; continue with defeat.train --resume {sets}")
         elif args.cmd == "ablate":
             info = ablate(Path(args.checkpoint), Path(args.run))
             print(f"{args.run}: the no-feat branch at step {info['step']}; continue with defeat.train --resume "

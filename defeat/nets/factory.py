@@ -23,7 +23,8 @@ class NetConfig:
     the paper says 0.001 for translation). use_features: build FeatNet. pretrained: local torchvision-format
     ImageNet ResNet file for DispNet's encoder (width 64 only); pose_pretrained: the same for PoseNet, defaulting
     to ``pretrained`` when both encoders have the same depth. None = from scratch. feat_blocks: residual blocks
-    in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model).
+    in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model). feat_local: FeatNet's
+    full-resolution branch on the contrast-normalised image (:class:`FeatNet`).
     """
 
     num_layers: int = ModelConfig.num_layers
@@ -37,6 +38,7 @@ class NetConfig:
     pose_num_layers: int = 18
     pose_pretrained: str | Path | None = None
     feat_blocks: tuple[int, int, int, int] = ModelConfig.feat_blocks
+    feat_local: bool = ModelConfig.feat_local
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:
@@ -49,7 +51,7 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
         "pose": PoseNet(cfg.pose_num_layers, cfg.width, cfg.pose_trans_scale, cfg.pose_rot_scale),
     })
     if cfg.use_features:
-        nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks))
+        nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local)
 
     pose_weights = cfg.pose_pretrained
     if pose_weights is None and cfg.pretrained is not None and cfg.pose_num_layers == cfg.num_layers:

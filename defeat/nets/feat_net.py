@@ -11,6 +11,14 @@ Layout of the official DeFeat-Net FeatNet (a PSMNet-style feature extractor), wi
   plus the ``first_conv`` skip, upsampled to full resolution, ``feature_conv`` 1x1 to n, L2-normalised.
 
 Upsampling is bilinear with align_corners=True as in the official code (so its checkpoints behave the same).
+
+Optional local branch (``local_branch``, not in the official code): three 3x3 ConvBlocks at full resolution on
+the locally contrast-normalised grey image (:func:`local_contrast`), projected to n by a 1x1 convolution that
+starts at zero and added before the normalisation. Why: the context path reaches full resolution only through
+upsampling, and the low-contrast texture that tells a point from its neighbours a few pixels away (road,
+walls, night) is small beside the context activations; contrast normalisation also takes out the local gain
+and offset that separate day from night. Zero-initialised, it can be added to a trained FeatNet and leaves its
+output unchanged until training uses it (``defeat.train_state grow``).
 """
 from __future__ import annotations
 
@@ -24,6 +32,20 @@ from .layers import ConvBlock, ResidualBlock, check_image, scaled_channels
 
 SPP_POOLS = (32, 16, 8, 4)
 STAGE_BLOCKS = (3, 16, 3, 3)
+LCN_WINDOW = 7      # px: the window of the local mean and standard deviation
+LCN_EPS = 1e-3      # intensity floor of the local standard deviation (images in [0, 1]; night texture is faint)
+
+
+def local_contrast(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LCN_EPS) -> torch.Tensor:
+    """(B, 3, H, W) image in [0, 1] -> (B, 1, H, W) grey ``(g - mean) / sqrt(var + eps^2)`` over a square window.
+
+    The window is clipped at the border (its mean and variance over the pixels inside the image).
+    """
+    g = x.mean(dim=1, keepdim=True)
+    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
+    mu = F.avg_pool2d(g, **pool)
+    var = (F.avg_pool2d(g * g, **pool) - mu * mu).clamp(min=0.0)
+    return (g - mu) / torch.sqrt(var + eps ** 2)
 
 
 class PyramidPool(nn.Module):
@@ -60,9 +82,11 @@ class FeatNet(nn.Module):
         n_dims: descriptor dimension n.
         width: base channels w (official 32); all stages scale with it.
         blocks: residual blocks in layer1..layer4 (official (3, 16, 3, 3)).
+        local_branch: add the full-resolution branch on the contrast-normalised image (module docstring).
     """
 
-    def __init__(self, n_dims: int = 32, width: int = 32, blocks: tuple[int, int, int, int] = STAGE_BLOCKS) -> None:
+    def __init__(self, n_dims: int = 32, width: int = 32, blocks: tuple[int, int, int, int] = STAGE_BLOCKS,
+                 local_branch: bool = False) -> None:
         super().__init__()
         if n_dims < 1 or width < 1 or len(blocks) != 4 or min(blocks) < 1:
             raise ValueError(f"FeatNet: need n_dims >= 1, width >= 1 and four stage block counts >= 1, "
@@ -88,6 +112,13 @@ class FeatNet(nn.Module):
             ("conv", nn.Conv2d(c4, w, kernel_size=1, bias=False)),
         ]))
         self.feature_conv = nn.Conv2d(w, n_dims, kernel_size=1, bias=False)
+        self.local = None
+        if local_branch:
+            self.local = nn.Sequential(OrderedDict([
+                ("block1", ConvBlock(1, w, 3)), ("block2", ConvBlock(w, w, 3)), ("block3", ConvBlock(w, w, 3)),
+                ("conv", nn.Conv2d(w, n_dims, kernel_size=1, bias=False)),
+            ]))
+            nn.init.zeros_(self.local.conv.weight)
 
     def _make_layer(self, out_ch: int, n_blocks: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
         layers = OrderedDict([("block1", ResidualBlock(self._in_ch, out_ch, stride, dilation))])
@@ -107,4 +138,6 @@ class FeatNet(nn.Module):
         fused = _upsample_like(torch.cat([raw, deep, *pyramid], dim=1), skip)
         out = self.last_conv(fused) + skip
         out = self.feature_conv(_upsample_like(out, x))
+        if self.local is not None:
+            out = out + self.local(local_contrast(x))
         return F.normalize(out, p=2, dim=1)

@@ -270,3 +270,33 @@ def test_no_feat_ablation_branches_off_the_full_run(straight_run, tmp_path, data
     assert state_main(["ablate", "--checkpoint", str(straight_run / "checkpoints" / "last.pt"),
                        "--run", str(tmp_path / "late")]) == 2
     assert "feat_warp_warmup" in capsys.readouterr().err
+
+
+def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, tmp_path, data_root):
+    """grow: the grown run starts with every trained weight, moment and the step as they were, the new
+    FeatNet branch at zero (so the same descriptors), and resumes; a key that changes a shape is refused."""
+    from defeat.model import DeFeatModel
+    from defeat.train_state import main as state_main
+
+    src = straight_run / "checkpoints" / "last.pt"
+    branch = tmp_path / "grown"
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(branch), "--set", "model.feat_local=true"]) == 0
+    a, b = _state(src), _state(branch / "checkpoints" / "last.pt")
+    assert b["config"]["model"]["feat_local"] is True and b["step"] == a["step"]
+    added = [k for k in b["model"] if k not in a["model"]]
+    assert added and all(k.startswith("nets.feat.local.") for k in added)
+    assert not b["model"]["nets.feat.local.conv.weight"].any()
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    names_a = [n for n, _ in DeFeatModel(a["config"]).named_parameters()]
+    names_b = [n for n, _ in DeFeatModel(b["config"]).named_parameters()]
+    for j, name in enumerate(names_b):
+        if name in names_a:
+            assert torch.equal(b["optimizer"]["state"][j]["exp_avg"], a["optimizer"]["state"][names_a.index(name)]["exp_avg"])
+        else:
+            assert j not in b["optimizer"]["state"]
+    assert main(_args(branch, data_root, 6, "model.feat_local=true") + ["--resume"]) == 0
+    after = _state(branch / "checkpoints" / "last.pt")
+    assert after["step"] == 6 and after["model"]["nets.feat.local.conv.weight"].any()
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "wider"),
+                       "--set", "model.feat_dims=4"]) == 2

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from defeat.nets import DispNet, FeatNet, NetConfig, PoseNet, build_networks
 
@@ -154,3 +155,40 @@ def test_posenet_and_featnet_reject_bad_input() -> None:
         DispNet(num_layers=101)
     with pytest.raises(ValueError):
         FeatNet(n_dims=0)
+
+
+def test_local_contrast_against_brute_force_window() -> None:
+    """(g - mean) / sqrt(var + eps^2) over each pixel's window clipped to the image, in float64 by loops."""
+    import numpy as np
+
+    from defeat.nets.feat_net import local_contrast
+
+    x = torch.rand(1, 3, 9, 11, generator=torch.Generator().manual_seed(0))
+    got = local_contrast(x, window=5, eps=1e-3)[0, 0].double().numpy()
+    g = x[0].double().mean(0).numpy()
+    want = np.zeros_like(g)
+    for v in range(g.shape[0]):
+        for u in range(g.shape[1]):
+            win = g[max(0, v - 2):v + 3, max(0, u - 2):u + 3]
+            want[v, u] = (g[v, u] - win.mean()) / np.sqrt(((win - win.mean()) ** 2).mean() + 1e-6)
+    assert np.allclose(got, want, atol=1e-4)
+    # invariant to a gain and offset of the image (where the window has contrast well above eps)
+    assert torch.allclose(local_contrast(0.3 * x + 0.1, 5, 1e-6), local_contrast(x, 5, 1e-6), atol=1e-3)
+
+
+def test_featnet_local_branch_starts_as_the_plain_net_and_then_learns() -> None:
+    """Zero-initialised, the branch leaves a trained FeatNet's descriptors unchanged; one step gives it weights."""
+    torch.manual_seed(0)
+    plain = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1)).eval()
+    local = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True).eval()
+    missing = local.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("local.") for k in missing)
+    x = _images(2, 32, 48)
+    assert torch.equal(local(x), plain(x))
+    local.train()
+    opt = torch.optim.SGD(local.parameters(), lr=0.1)
+    target = F.normalize(torch.randn(2, 6, 32, 48), dim=1)
+    (local(x) - target).pow(2).sum().backward()
+    assert local.local.conv.weight.grad.abs().sum() > 0
+    opt.step()
+    assert local.local.conv.weight.abs().sum() > 0
