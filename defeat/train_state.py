@@ -28,6 +28,7 @@ correction from zero, as a fresh Adam at the run's learning rate, on the exact w
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -152,8 +153,6 @@ def _branch(ck: dict, checkpoint: Path, run: Path) -> dict:
     save_atomic(ck, last)
     src = checkpoint.parent.parent / "metrics.jsonl"
     if src.is_file():  # the shared history up to the branch
-        import json
-
         lines = [x for x in src.read_text().splitlines() if x.strip() and json.loads(x).get("step", 0) <= ck["step"]]
         (run / "metrics.jsonl").write_text("\n".join(lines) + "\n")
     return {"step": ck["step"]}
@@ -213,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.cmd == "grow":
             keys = _model_keys(args.set)
             info = grow(Path(args.checkpoint), Path(args.run), keys)
-            sets = " ".join(f"--set model.{k}={v}" for k, v in keys.items())
+            sets = " ".join(f"--set model.{k}={json.dumps(v)}" for k, v in keys.items())
             print(f"{args.run}: grown at step {info['step']}; continue with defeat.train --resume {sets}")
         elif args.cmd == "ablate":
             info = ablate(Path(args.checkpoint), Path(args.run))

@@ -225,7 +225,8 @@ def _essential_magsac(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, max
     Why: at the learned front end's night inlier ratios (0.25-0.45) pycolmap's stopping rule runs thousands
     of samples a frame; MAGSAC++ scores a model by a marginal over noise scales and stops far earlier for
     as good a model (docs/experiments.md). The inliers are the matches within ``max_error_px`` of the
-    recovered pose's epipolar geometry (Sampson distance, pixels), so they mean what colmap's do.
+    recovered pose's epipolar geometry (Sampson distance, pixels) that triangulate in front of both cameras:
+    colmap's inliers, exactly (checked on its own models), so the two solvers' counts mean the same.
     """
     p = cv2.UsacParams()
     p.randomGeneratorState = int(seed)
@@ -241,7 +242,14 @@ def _essential_magsac(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, max
     _, R, t, _ = cv2.recoverPose(E, kp_ref, kp_cur, K, mask=mask.copy())
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t[:, 0]
-    return T, sampson_distance(T, kp_ref, kp_cur, K) < max_error_px
+    return T, (sampson_distance(T, kp_ref, kp_cur, K) < max_error_px) & in_front(T, kp_ref, kp_cur, K)
+
+
+def in_front(T_cur_ref: np.ndarray, kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) bool: the match triangulates in front of both cameras (the cheirality test colmap's inliers pass)."""
+    X = triangulate(T_cur_ref, kp_ref, kp_cur, K)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(X).all(1) & (X[:, 2] > 0) & (transform(T_cur_ref, X)[:, 2] > 0)
 
 
 def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_ref: Optional[np.ndarray] = None,

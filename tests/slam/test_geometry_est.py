@@ -124,3 +124,16 @@ def test_rotation_angle_against_rotation_vectors():
         axis = rng.normal(size=3)
         R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * ang).as_matrix()
         assert abs(rotation_angle_deg(R) - np.degrees(ang)) < 1e-7 * max(1.0, np.degrees(ang))
+
+
+def test_magsac_inliers_mean_what_colmaps_do():
+    """colmap's essential-matrix inliers are the matches within the threshold (Sampson, px) that triangulate in
+    front of both cameras; the MAGSAC path counts its inliers the same way, so PnP-against-essential comparisons
+    do not depend on the solver."""
+    from slam.geometry_est import in_front, sampson_distance
+
+    T, kp_ref, z, kp_cur, bad = _scene(seed=5, outliers=0.4)
+    for solver in ("colmap", "magsac"):
+        T_est, inl = pose_essential(kp_ref, kp_cur, K, depth_ref=None, max_error_px=1.0, hw=HW, solver=solver)
+        want = (sampson_distance(T_est, kp_ref, kp_cur, K) < 1.0) & in_front(T_est, kp_ref, kp_cur, K)
+        assert np.array_equal(inl, want), solver
