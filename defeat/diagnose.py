@@ -23,6 +23,8 @@ Writes FILE.json with:
   ``pose_translation_cos``: cosine between PoseNet's translation for (t, t+1) and the true one, mean over
   the pairs (both at the trained size). A run whose depth and pose never bootstrapped shows Spearman and
   cosine near 0;
+- ``patch_reference``: the same two feature scores of a descriptor nobody trained, the normalised 7x7 grey
+  patch (:mod:`defeat.patch_reference`), on the same frames and matches: what plain local appearance reaches;
 - the checkpoint, its config and the package version.
 
 A checkpoint without FeatNet (the no-feat ablation) gets the depth and pose scores only (``features``: false).
@@ -51,6 +53,7 @@ from .data.registry import open_sequence
 from .data.sequence import Sequence, scale_intrinsics
 from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth, pixel_grid
 from .losses.photometric import psi
+from .patch_reference import patch_reference
 from .predict import DeFeatPredictor
 
 WARP_SCALES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -282,11 +285,20 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     total = {k: sum(s[k] for s in sums) for k in sums[0]}
     f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
     p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
-    return {**match_scores(feats, depths, K, seq, ts, pos), "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
+    return {**match_scores(feats, depths, K, seq, ts, pos), "patch_reference": _patch_scores(images, depths, K, seq, ts, pos),
+            "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
             "feat_warp_argmin_scale": WARP_SCALES[int(np.argmin(f_curve))],
             "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
             "warp_pixels": total["pixels"], "frames": ts, "pairs": len(ts), "size": list(size),
             "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha, **geometry}
+
+
+def _patch_scores(images: torch.Tensor, depths: torch.Tensor, K: torch.Tensor, seq: Sequence, ts: list[int],
+                  pos: dict[int, int]) -> dict:
+    """:func:`defeat.patch_reference.patch_reference` on the pairs (t, t + 1) and their ground-truth matches."""
+    gt = [gt_matches(depths[pos[t]], depths[pos[t + 1]], K, relative_pose(seq, t)) for t in ts]
+    return patch_reference(images, [(pos[t], pos[t + 1]) for t in ts],
+                           lambda f_a, f_b, i: true_match_counts(f_a, f_b, *gt[i]))
 
 
 def _geometry(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, seq: Sequence, ts: list[int],
@@ -354,6 +366,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
           f"{r['positional_share']:.3f}, true match beats same pixel {tmr} of {r['true_match_points']}, "
           f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); {geometry}")
+    ref = r["patch_reference"]
+    ref_tmr = "n/a" if ref["true_match_rate"] is None else f"{ref['true_match_rate']:.3f}"
+    print(f"  reference, {ref['descriptor']} (not trained): positional share {ref['positional_share']:.3f}, "
+          f"true match beats same pixel {ref_tmr}")
     return 0
 
 
