@@ -104,8 +104,12 @@ def check_compatible(ckpt_cfg: dict, cfg: dict, path: str | Path) -> None:
     """Stop with the differing keys when a checkpoint's networks differ from the requested ones.
 
     A model key the checkpoint's config lacks (added to the schema after it was written) counts as its default,
-    which builds the networks the checkpoint was trained with."""
-    diffs = diff_sections({"model": {**DEFAULTS["model"], **ckpt_cfg["model"]}}, cfg, "model")
+    which builds the networks the checkpoint was trained with; without FeatNet on either side its keys
+    (``feat_*``) describe nothing and are not compared."""
+    a, b = {**DEFAULTS["model"], **ckpt_cfg["model"]}, dict(cfg["model"])
+    if not a["use_features"] and not b["use_features"]:
+        a, b = ({k: v for k, v in m.items() if not k.startswith("feat_")} for m in (a, b))
+    diffs = diff_sections({"model": a}, {"model": b}, "model")
     if diffs:
         raise IncompatibleCheckpoint(f"{path} was trained with a different network config: " + "; ".join(diffs))
 

@@ -8,8 +8,8 @@
         --set model.feat_local=true
 
 ``grow`` continues a run with networks that have more parts (``--set model.feat_local=true``): every trained
-weight and its Adam moments as they were, the new parameters at their initialisation (FeatNet's local branch
-starts at zero, so the grown model computes what the checkpoint did), the step and schedule unchanged.
+weight and its Adam moments as they were, the new parameters at their initialisation (drawn with the run's
+seed), the step and schedule unchanged.
 
 ``ablate`` branches the "no feat" ablation off the full model: the same checkpoint without FeatNet (its
 weights and Adam moments), ``model.use_features`` false. Until ``loss.feat_warp_warmup`` no feature term
@@ -24,6 +24,9 @@ bfloat16 rounding of the moments, not bit for bit. ``--moments none`` leaves the
 file again, for a git history near its budget): the resumed run restarts Adam's moments and their bias
 correction from zero, as a fresh Adam at the run's learning rate, on the exact weights. The run's
 ``metrics.jsonl`` and ``run.json`` travel inside it, so the log of the whole run survives across machines.
+``--weights float16`` also stores the weights and BatchNorm statistics in float16 (half the file again; unpack
+returns them to float32): the resumed run starts from weights rounded to 11 significant bits, a perturbation
+far below one training step's, for a history that must stay small.
 """
 from __future__ import annotations
 
@@ -45,10 +48,16 @@ def _cast_moments(optimizer: dict, dtype: torch.dtype) -> dict:
     return {**optimizer, "state": state}
 
 
-def pack(run: Path, out: Path, moments: str = "bfloat16") -> dict:
+def _cast_floats(state: dict, dtype: torch.dtype) -> dict:
+    return {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in state.items()}
+
+
+def pack(run: Path, out: Path, moments: str = "bfloat16", weights: str = "float32") -> dict:
     """Write ``run``'s last checkpoint, log and run record to ``out``, Adam's moments in bfloat16 or (``moments``
-    "none") left out; returns a summary."""
+    "none") left out, the weights in float32 or float16; returns a summary."""
     ck = load_checkpoint(run / "checkpoints" / "last.pt")
+    if weights not in ("float32", "float16"):
+        raise CheckpointError(f"weights {weights!r}: expected 'float32' or 'float16'")
     if ck["optimizer"] is None:
         raise CheckpointError(f"{run}/checkpoints/last.pt has no optimiser state: not a training checkpoint")
     if moments == "none":
@@ -61,7 +70,9 @@ def pack(run: Path, out: Path, moments: str = "bfloat16") -> dict:
     for name in ("metrics.jsonl", "run.json"):
         if (run / name).is_file():
             files[name] = (run / name).read_text()
-    ck["extra"] = {**ck["extra"], "packed_files": files}
+    if weights == "float16":
+        ck["model"] = _cast_floats(ck["model"], torch.float16)
+    ck["extra"] = {**ck["extra"], "packed_files": files, "packed_weights": weights}
     save_atomic(ck, out)
     return {"step": ck["step"], "bytes": out.stat().st_size}
 
@@ -78,6 +89,8 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
         if have >= ck["step"]:
             return {"step": have, "restored": False}
     ck["optimizer"] = _cast_moments(ck["optimizer"], torch.float32)
+    if ck["extra"].pop("packed_weights", "float32") != "float32":
+        ck["model"] = _cast_floats(ck["model"], torch.float32)
     files = ck["extra"].pop("packed_files", {})
     run.mkdir(parents=True, exist_ok=True)
     for name, text in files.items():
@@ -193,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--out", required=True)
     a.add_argument("--moments", choices=("bfloat16", "none"), default="bfloat16",
                    help="Adam's moments in bfloat16 (default), or none: the resumed run restarts them")
+    a.add_argument("--weights", choices=("float32", "float16"), default="float32",
+                   help="the weights exactly (default), or rounded to float16 for a smaller file")
     b = sub.add_parser("unpack", help="compact state file -> run folder, ready for --resume")
     b.add_argument("--state", required=True)
     b.add_argument("--run", required=True)
@@ -207,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
-            info = pack(Path(args.run), Path(args.out), args.moments)
+            info = pack(Path(args.run), Path(args.out), args.moments, args.weights)
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
         elif args.cmd == "grow":
             keys = _model_keys(args.set)

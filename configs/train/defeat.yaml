@@ -22,6 +22,10 @@ model:
   feat_width: 16
   feat_dims: 16
   feat_blocks: [1, 4, 1, 1]
+  # A full-resolution branch on the contrast-normalised image: without it the descriptors stayed smooth and
+  # largely positional, and a point was not told from its neighbour a few pixels on (docs/experiments.md,
+  # "A local branch for FeatNet"). The committed run grew it at step 5000 (defeat.train_state grow).
+  feat_local: true
 loss:
   max_positives: 4000
   # The official code's normalisation of the feature terms (added inside its 4-scale loop, then divided by 4).

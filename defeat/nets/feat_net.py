@@ -13,12 +13,11 @@ Layout of the official DeFeat-Net FeatNet (a PSMNet-style feature extractor), wi
 Upsampling is bilinear with align_corners=True as in the official code (so its checkpoints behave the same).
 
 Optional local branch (``local_branch``, not in the official code): three 3x3 ConvBlocks at full resolution on
-the locally contrast-normalised grey image (:func:`local_contrast`), projected to n by a 1x1 convolution that
-starts at zero and added before the normalisation. Why: the context path reaches full resolution only through
+the locally contrast-normalised grey image (:func:`local_contrast`), projected to n by a 1x1 convolution
+(initialised at ``LOCAL_INIT_STD``) and added before the normalisation. Why: the context path reaches full resolution only through
 upsampling, and the low-contrast texture that tells a point from its neighbours a few pixels away (road,
 walls, night) is small beside the context activations; contrast normalisation also takes out the local gain
-and offset that separate day from night. Zero-initialised, it can be added to a trained FeatNet and leaves its
-output unchanged until training uses it (``defeat.train_state grow``).
+and offset that separate day from night. It can be added to a trained FeatNet (``defeat.train_state grow``).
 """
 from __future__ import annotations
 
@@ -34,6 +33,10 @@ SPP_POOLS = (32, 16, 8, 4)
 STAGE_BLOCKS = (3, 16, 3, 3)
 LCN_WINDOW = 7      # px: the window of the local mean and standard deviation
 LCN_EPS = 1e-3      # intensity floor of the local standard deviation (images in [0, 1]; night texture is faint)
+# The branch's projection starts at this std: its output then has a norm of about 2 on a frame, a third of a
+# trained context path's. Started at zero, Adam at the run's learning rate grows it too slowly to matter; at
+# this size it disturbs the descriptors for a few hundred steps and then makes them local (docs/experiments.md).
+LOCAL_INIT_STD = 2.5
 
 
 def local_contrast(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LCN_EPS) -> torch.Tensor:
@@ -118,7 +121,7 @@ class FeatNet(nn.Module):
                 ("block1", ConvBlock(1, w, 3)), ("block2", ConvBlock(w, w, 3)), ("block3", ConvBlock(w, w, 3)),
                 ("conv", nn.Conv2d(w, n_dims, kernel_size=1, bias=False)),
             ]))
-            nn.init.zeros_(self.local.conv.weight)
+            nn.init.normal_(self.local.conv.weight, std=LOCAL_INIT_STD)
 
     def _make_layer(self, out_ch: int, n_blocks: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
         layers = OrderedDict([("block1", ResidualBlock(self._in_ch, out_ch, stride, dilation))])

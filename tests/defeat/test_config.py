@@ -59,3 +59,16 @@ def test_values_are_checked_against_the_schema_types():
     with pytest.raises(ConfigError, match=r"'cross_domain\.runs\[0\]' must be a list of 2"):
         validate({"cross_domain": {"runs": [["a", "b", "c"]]}})
     assert validate({"train": {"lr": "3e-4"}})["train"]["lr"] == pytest.approx(3e-4)
+
+
+def test_checkpoint_compatibility_reads_missing_keys_as_defaults_and_ignores_featnet_without_it():
+    from defeat.checkpoint import IncompatibleCheckpoint, check_compatible
+    from defeat.config import DEFAULTS, load_config
+
+    cfg = load_config(None)
+    old = {"model": {k: v for k, v in DEFAULTS["model"].items() if k != "feat_local"}}   # written before the key
+    check_compatible(old, cfg, "old.pt")
+    with pytest.raises(IncompatibleCheckpoint, match="feat_local"):
+        check_compatible(old, load_config(None, ["model.feat_local=true"]), "old.pt")
+    nofeat = {"model": {**old["model"], "use_features": False}}
+    check_compatible(nofeat, load_config(None, ["model.use_features=false", "model.feat_local=true"]), "nofeat.pt")

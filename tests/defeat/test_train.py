@@ -242,6 +242,29 @@ def test_packed_state_without_moments_restarts_adam(straight_run, tmp_path, data
     assert {float(s["step"]) for s in after["optimizer"]["state"].values()} == {1.0}  # one step of a fresh Adam
 
 
+def test_packed_state_with_float16_weights_resumes_in_float32(straight_run, tmp_path, data_root):
+    """pack --weights float16: a smaller file; unpack gives float32 weights within float16 rounding of the run's
+    (integer buffers exact), and the run resumes from them."""
+    from defeat.train_state import main as state_main
+
+    half, small = tmp_path / "half.pt", tmp_path / "small.pt"
+    assert state_main(["pack", "--run", str(straight_run), "--out", str(half), "--moments", "none",
+                       "--weights", "float16"]) == 0
+    assert state_main(["pack", "--run", str(straight_run), "--out", str(small), "--moments", "none"]) == 0
+    assert half.stat().st_size < 0.65 * small.stat().st_size
+    moved = tmp_path / "moved16"
+    assert state_main(["unpack", "--state", str(half), "--run", str(moved)]) == 0
+    src, back = _state(straight_run / "checkpoints" / "last.pt"), _state(moved / "checkpoints" / "last.pt")
+    assert "packed_weights" not in back["extra"]
+    for k, v in src["model"].items():
+        assert back["model"][k].dtype == v.dtype, k
+        if v.is_floating_point():
+            assert torch.equal(back["model"][k], v.half().float()), k
+        else:
+            assert torch.equal(back["model"][k], v), k
+    assert main(_args(moved, data_root, src["step"] + 1) + ["--resume"]) == 0
+
+
 def test_no_feat_ablation_branches_off_the_full_run(straight_run, tmp_path, data_root, capsys):
     """ablate: the full model's checkpoint without FeatNet resumes as the no-feat run; DispNet, PoseNet and
     their Adam moments carry over exactly; refused once the feature-warp loss has trained them."""
@@ -274,7 +297,7 @@ def test_no_feat_ablation_branches_off_the_full_run(straight_run, tmp_path, data
 
 def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, tmp_path, data_root):
     """grow: the grown run starts with every trained weight, moment and the step as they were, the new
-    FeatNet branch at zero (so the same descriptors), and resumes; a key that changes a shape is refused."""
+    FeatNet branch at its initialisation, and resumes; a key that changes a shape is refused."""
     from defeat.model import DeFeatModel
     from defeat.train_state import main as state_main
 
@@ -285,7 +308,7 @@ def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, t
     assert b["config"]["model"]["feat_local"] is True and b["step"] == a["step"]
     added = [k for k in b["model"] if k not in a["model"]]
     assert added and all(k.startswith("nets.feat.local.") for k in added)
-    assert not b["model"]["nets.feat.local.conv.weight"].any()
+    grown_w = b["model"]["nets.feat.local.conv.weight"]
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
     names_a = [n for n, _ in DeFeatModel(a["config"]).named_parameters()]
@@ -297,6 +320,6 @@ def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, t
             assert j not in b["optimizer"]["state"]
     assert main(_args(branch, data_root, 6, "model.feat_local=true") + ["--resume"]) == 0
     after = _state(branch / "checkpoints" / "last.pt")
-    assert after["step"] == 6 and after["model"]["nets.feat.local.conv.weight"].any()
+    assert after["step"] == 6 and not torch.equal(after["model"]["nets.feat.local.conv.weight"], grown_w)
     assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "wider"),
                        "--set", "model.feat_dims=4"]) == 2

@@ -176,19 +176,23 @@ def test_local_contrast_against_brute_force_window() -> None:
     assert torch.allclose(local_contrast(0.3 * x + 0.1, 5, 1e-6), local_contrast(x, 5, 1e-6), atol=1e-3)
 
 
-def test_featnet_local_branch_starts_as_the_plain_net_and_then_learns() -> None:
-    """Zero-initialised, the branch leaves a trained FeatNet's descriptors unchanged; one step gives it weights."""
+def test_featnet_local_branch_adds_to_the_plain_net_and_learns() -> None:
+    """With the plain net's weights, the branch's projection (at LOCAL_INIT_STD) is what changes the output;
+    with it zeroed the output is the plain net's; gradients reach every part of the branch."""
     torch.manual_seed(0)
     plain = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1)).eval()
     local = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True).eval()
     missing = local.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith("local.") for k in missing)
     x = _images(2, 32, 48)
-    assert torch.equal(local(x), plain(x))
+    assert not torch.allclose(local(x), plain(x))
+    with torch.no_grad():
+        saved = local.local.conv.weight.clone()
+        local.local.conv.weight.zero_()
+        assert torch.equal(local(x), plain(x))
+        local.local.conv.weight.copy_(saved)
     local.train()
-    opt = torch.optim.SGD(local.parameters(), lr=0.1)
     target = F.normalize(torch.randn(2, 6, 32, 48), dim=1)
     (local(x) - target).pow(2).sum().backward()
-    assert local.local.conv.weight.grad.abs().sum() > 0
-    opt.step()
-    assert local.local.conv.weight.abs().sum() > 0
+    for name, p in local.local.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
