@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from . import __version__
-from .config import DEFAULTS, ConfigError, diff_sections, validate
+from .config import ConfigError, diff_sections, validate
 
 FORMAT = "defeat-slam-checkpoint/1"
 
@@ -103,10 +103,9 @@ def require_resumable(ckpt: dict, path: str | Path) -> None:
 def check_compatible(ckpt_cfg: dict, cfg: dict, path: str | Path) -> None:
     """Stop with the differing keys when a checkpoint's networks differ from the requested ones.
 
-    A model key the checkpoint's config lacks (added to the schema after it was written) counts as its default,
-    which builds the networks the checkpoint was trained with; without FeatNet on either side its keys
-    (``feat_*``) describe nothing and are not compared."""
-    a, b = {**DEFAULTS["model"], **ckpt_cfg["model"]}, dict(cfg["model"])
+    Both configs are resolved (:func:`load_checkpoint` fills a key the checkpoint predates with its default);
+    without FeatNet on either side its keys (``feat_*``) describe nothing and are not compared."""
+    a, b = ckpt_cfg["model"], cfg["model"]
     if not a["use_features"] and not b["use_features"]:
         a, b = ({k: v for k, v in m.items() if not k.startswith("feat_")} for m in (a, b))
     diffs = diff_sections({"model": a}, {"model": b}, "model")

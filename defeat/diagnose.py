@@ -53,7 +53,7 @@ from .data.registry import open_sequence
 from .data.sequence import Sequence, scale_intrinsics
 from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth, pixel_grid
 from .losses.photometric import psi
-from .patch_reference import patch_reference
+from .patch_reference import PATCH_RADIUS, patch_descriptors, streamed_positional_share
 from .predict import DeFeatPredictor
 
 WARP_SCALES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -191,14 +191,20 @@ def relative_pose(seq: Sequence, t: int) -> torch.Tensor:
     return torch.from_numpy(np.linalg.inv(seq.poses[t + 1]) @ seq.poses[t])
 
 
+def pair_matches(depths: torch.Tensor, K: torch.Tensor, seq: Sequence, ts: list[int], pos: dict[int, int]
+                 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`gt_matches` (src, dst) of each pair (t, t + 1) of ``ts``, from the frames' ``depths`` (B, h, w)."""
+    return [gt_matches(depths[pos[t]], depths[pos[t + 1]], K, relative_pose(seq, t)) for t in ts]
+
+
 def match_scores(feats: torch.Tensor, depths: torch.Tensor, K: torch.Tensor, seq: Sequence, ts: list[int],
-                 pos: dict[int, int]) -> dict:
+                 pos: dict[int, int], gt: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> dict:
     """The two feature diagnostics of any dense descriptor ``feats`` (B, n, h, w) of the frames ``pos`` (with
     ground-truth ``depths`` (B, h, w), K (3, 3) at that size): its positional share over the first frames of
-    the pairs, and how often the true match beats the same pixel (flow > MIN_FLOW_PX), pooled over the pairs."""
+    the pairs, and how often the true match beats the same pixel (flow > MIN_FLOW_PX), pooled over the pairs.
+    ``gt``: the pairs' :func:`pair_matches`, when already computed."""
     wins = n = 0
-    for t in ts:
-        src, dst = gt_matches(depths[pos[t]], depths[pos[t + 1]], K, relative_pose(seq, t))
+    for t, (src, dst) in zip(ts, gt if gt is not None else pair_matches(depths, K, seq, ts, pos)):
         w, c = true_match_counts(feats[pos[t]], feats[pos[t + 1]], src, dst)
         wins, n = wins + w, n + c
     return {"positional_share": positional_share(feats[[pos[t] for t in ts]].numpy()),
@@ -285,7 +291,8 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
     total = {k: sum(s[k] for s in sums) for k in sums[0]}
     f_curve = (total["feat"] / max(total["pixels"], 1)).tolist()
     p_curve = (total["photo"] / max(total["pixels"], 1)).tolist()
-    return {**match_scores(feats, depths, K, seq, ts, pos), "patch_reference": _patch_scores(images, depths, K, seq, ts, pos),
+    gt = pair_matches(depths, K, seq, ts, pos)
+    return {**match_scores(feats, depths, K, seq, ts, pos, gt), "patch_reference": _patch_scores(images, ts, pos, gt),
             "warp_scales": list(WARP_SCALES), "feat_warp_curve": f_curve,
             "feat_warp_argmin_scale": WARP_SCALES[int(np.argmin(f_curve))],
             "photo_warp_curve": p_curve, "photo_warp_argmin_scale": WARP_SCALES[int(np.argmin(p_curve))],
@@ -293,12 +300,19 @@ def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[in
             "K": K.tolist(), "min_flow_px": MIN_FLOW_PX, "occlusion_tol": OCCLUSION_TOL, "alpha": alpha, **geometry}
 
 
-def _patch_scores(images: torch.Tensor, depths: torch.Tensor, K: torch.Tensor, seq: Sequence, ts: list[int],
-                  pos: dict[int, int]) -> dict:
-    """:func:`defeat.patch_reference.patch_reference` on the pairs (t, t + 1) and their ground-truth matches."""
-    gt = [gt_matches(depths[pos[t]], depths[pos[t + 1]], K, relative_pose(seq, t)) for t in ts]
-    return patch_reference(images, [(pos[t], pos[t + 1]) for t in ts],
-                           lambda f_a, f_b, i: true_match_counts(f_a, f_b, *gt[i]))
+def _patch_scores(images: torch.Tensor, ts: list[int], pos: dict[int, int],
+                  gt: list[tuple[torch.Tensor, torch.Tensor]]) -> dict:
+    """:func:`match_scores` of the normalised grey patch (:mod:`defeat.patch_reference`), its maps made a pair at
+    a time (those of all frames at once would take hundreds of MB) and its share accumulated."""
+    share = streamed_positional_share(patch_descriptors(images[pos[t]:pos[t] + 1])[0] for t in ts)
+    wins = n = 0
+    for t, (src, dst) in zip(ts, gt):
+        f = patch_descriptors(images[[pos[t], pos[t + 1]]])
+        w, c = true_match_counts(f[0], f[1], src, dst)
+        wins, n = wins + w, n + c
+    side = 2 * PATCH_RADIUS + 1
+    return {"descriptor": f"normalised {side}x{side} grey patch", "positional_share": share,
+            "true_match_rate": wins / n if n else None}
 
 
 def _geometry(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, seq: Sequence, ts: list[int],

@@ -5,12 +5,12 @@ targets, and whether a target is out of reach of *any* local descriptor on a giv
 network is a different question. The patch (grey values of the (2r+1)^2 window, mean removed, unit length:
 normalised cross-correlation) says what plain local appearance reaches on the same frames and matches.
 
-Patch maps of a whole diagnose batch would take hundreds of MB, so they are made a frame or a pair at a
-time and the positional share is accumulated (:func:`streamed_positional_share`).
+Patch maps of a whole diagnose batch would take hundreds of MB, so ``defeat.diagnose`` makes them a frame or a
+pair at a time and accumulates the positional share (:func:`streamed_positional_share`).
 """
 from __future__ import annotations
 
-from typing import Callable, Iterable
+from typing import Iterable
 
 import torch
 import torch.nn.functional as F
@@ -54,22 +54,3 @@ def streamed_positional_share(maps: Iterable[torch.Tensor]) -> float:
         return 0.0
     between = n * float(((s1 / n - mu[:, None, None]) ** 2).sum())
     return between / total
-
-
-def patch_reference(images: torch.Tensor, pairs: list[tuple[int, int]],
-                    match_counts: Callable[[torch.Tensor, torch.Tensor, int], tuple[int, int]],
-                    radius: int = PATCH_RADIUS) -> dict:
-    """Positional share over the pairs' first frames and the pooled true-match rate of the patch descriptor.
-
-    Args:
-        images: (B, 3, H, W) frames; ``pairs``: (row of t, row of t+1) into them.
-        match_counts: (f_t (n, H, W), f_t1 (n, H, W), pair index) -> (wins, considered), as for FeatNet.
-    """
-    share = streamed_positional_share(patch_descriptors(images[a:a + 1], radius)[0] for a, _ in pairs)
-    wins = considered = 0
-    for i, (a, b) in enumerate(pairs):
-        f = patch_descriptors(images[[a, b]], radius)
-        w, c = match_counts(f[0], f[1], i)
-        wins, considered = wins + w, considered + c
-    return {"descriptor": f"normalised {2 * radius + 1}x{2 * radius + 1} grey patch", "positional_share": share,
-            "true_match_rate": wins / considered if considered else None}

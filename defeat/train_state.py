@@ -37,7 +37,10 @@ from pathlib import Path
 
 import torch
 
+from common.config import parse_override
+
 from .checkpoint import CheckpointError, load_checkpoint, save_atomic
+from .config import ConfigError, validate
 
 MOMENTS = ("exp_avg", "exp_avg_sq")
 
@@ -136,19 +139,16 @@ def without_features(ck: dict) -> dict:
 
 def grown(ck: dict, model_keys: dict) -> dict:
     """The training checkpoint ``ck`` under the model keys ``model_keys``, which may only add parameters."""
-    import dataclasses
-
-    from .config import ModelConfig
     from .model import DeFeatModel
 
-    known = {f.name for f in dataclasses.fields(ModelConfig)}
-    bad = sorted(set(model_keys) - known)
-    if bad:
-        raise CheckpointError(f"unknown model keys {bad}; expected some of {sorted(known)}")
     cfg = ck["config"]
-    config = {**cfg, "model": {**cfg["model"], **model_keys}}
-    torch.manual_seed(int(cfg["seed"]))  # the new parameters' initialisation is reproducible
-    state = DeFeatModel(config).state_dict()
+    try:  # the typed schema checks the keys and their types
+        config = validate({**cfg, "model": {**cfg["model"], **model_keys}})
+    except ConfigError as exc:
+        raise CheckpointError(f"grow: {exc}") from None
+    with torch.random.fork_rng(devices=[]):  # the new parameters' draw is reproducible and leaves the caller's RNG
+        torch.manual_seed(int(cfg["seed"]))
+        state = DeFeatModel(config).state_dict()
     for k, v in ck["model"].items():
         if k not in state or state[k].shape != v.shape:
             raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
@@ -157,11 +157,16 @@ def grown(ck: dict, model_keys: dict) -> dict:
     return {**ck, "config": config, "model": state, "optimizer": optimizer}
 
 
+def _require_new_run(run: Path, cmd: str) -> None:
+    """Refuse, before any work, a run folder that already has a checkpoint: ``cmd`` starts a new one."""
+    last = run / "checkpoints" / "last.pt"
+    if last.exists():
+        raise CheckpointError(f"{last} exists: {cmd} starts a new run folder")
+
+
 def _branch(ck: dict, checkpoint: Path, run: Path) -> dict:
     """Write ``ck`` as the new run folder ``run``'s last checkpoint, with the log of ``checkpoint``'s run to its step."""
     last = run / "checkpoints" / "last.pt"
-    if last.exists():
-        raise CheckpointError(f"{last} exists: a branch starts a new run folder")
     last.parent.mkdir(parents=True, exist_ok=True)
     save_atomic(ck, last)
     src = checkpoint.parent.parent / "metrics.jsonl"
@@ -173,28 +178,27 @@ def _branch(ck: dict, checkpoint: Path, run: Path) -> dict:
 
 def ablate(checkpoint: Path, run: Path) -> dict:
     """Start the no-feat run folder ``run`` from the full model's training ``checkpoint``."""
-    if (run / "checkpoints" / "last.pt").exists():
-        raise CheckpointError(f"{run / 'checkpoints' / 'last.pt'} exists: ablate starts a new run folder")
+    _require_new_run(run, "ablate")
     return _branch(without_features(load_checkpoint(checkpoint)), checkpoint, run)
 
 
 def grow(checkpoint: Path, run: Path, model_keys: dict) -> dict:
     """Start the run folder ``run`` from the training ``checkpoint`` with the networks of ``model_keys``."""
-    if (run / "checkpoints" / "last.pt").exists():
-        raise CheckpointError(f"{run / 'checkpoints' / 'last.pt'} exists: grow starts a new run folder")
+    _require_new_run(run, "grow")
     return _branch(grown(load_checkpoint(checkpoint), model_keys), checkpoint, run)
 
 
 def _model_keys(items: list[str]) -> dict:
-    """``model.KEY=VALUE`` items -> {KEY: VALUE} (values as YAML)."""
-    import yaml
-
+    """``model.KEY=VALUE`` items -> {KEY: VALUE} (values as YAML, as every ``--set``)."""
     out = {}
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.startswith("model."):
-            raise CheckpointError(f"--set {item!r}: expected model.KEY=VALUE")
-        out[key[len("model."):]] = yaml.safe_load(value)
+        try:
+            section = parse_override(item)
+        except ConfigError as exc:
+            raise CheckpointError(str(exc)) from None
+        if set(section) != {"model"}:
+            raise CheckpointError(f"--set {item!r}: grow changes the networks only (model.KEY=VALUE)")
+        out.update(section["model"])
     return out
 
 

@@ -39,8 +39,9 @@ def references(name: str, n_frames: int, xfeat: XFeatSource) -> dict:
         fm = torch.cat([xfeat.model.net(big[i:i + 8])[0] for i in range(0, len(big), 8)])
     fx = F.normalize(F.interpolate(fm, size=SIZE, mode="bilinear", align_corners=False), dim=1)
     K = torch.from_numpy(scale_intrinsics(seq.K, seq.size, SIZE))
-    return {"frames": ts, "size": list(SIZE), "rgb": D.match_scores(images.float(), depths, K, seq, ts, pos),
-            "xfeat": D.match_scores(fx, depths, K, seq, ts, pos)}
+    gt = D.pair_matches(depths, K, seq, ts, pos)
+    return {"frames": ts, "size": list(SIZE), "rgb": D.match_scores(images.float(), depths, K, seq, ts, pos, gt),
+            "xfeat": D.match_scores(fx, depths, K, seq, ts, pos, gt)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,9 +33,9 @@ SPP_POOLS = (32, 16, 8, 4)
 STAGE_BLOCKS = (3, 16, 3, 3)
 LCN_WINDOW = 7      # px: the window of the local mean and standard deviation
 LCN_EPS = 1e-3      # intensity floor of the local standard deviation (images in [0, 1]; night texture is faint)
-# The branch's projection starts at this std: its output then has a norm of about 2 on a frame, a third of a
-# trained context path's. Started at zero, Adam at the run's learning rate grows it too slowly to matter; at
-# this size it disturbs the descriptors for a few hundred steps and then makes them local (docs/experiments.md).
+# The branch's projection starts at this std, sized so that the branch's output starts at about a third of a
+# trained context path's: started at zero, Adam at the run's learning rate grows it too slowly to matter
+# (docs/experiments.md, "A local branch for FeatNet").
 LOCAL_INIT_STD = 2.5
 
 

@@ -66,9 +66,10 @@ def test_checkpoint_compatibility_reads_missing_keys_as_defaults_and_ignores_fea
     from defeat.config import DEFAULTS, load_config
 
     cfg = load_config(None)
-    old = {"model": {k: v for k, v in DEFAULTS["model"].items() if k != "feat_local"}}   # written before the key
+    # a checkpoint written before the key: load_checkpoint resolves its config with validate
+    old = validate({"model": {k: v for k, v in DEFAULTS["model"].items() if k != "feat_local"}})
     check_compatible(old, cfg, "old.pt")
     with pytest.raises(IncompatibleCheckpoint, match="feat_local"):
         check_compatible(old, load_config(None, ["model.feat_local=true"]), "old.pt")
-    nofeat = {"model": {**old["model"], "use_features": False}}
+    nofeat = validate({"model": {**old["model"], "use_features": False}})
     check_compatible(nofeat, load_config(None, ["model.use_features=false", "model.feat_local=true"]), "nofeat.pt")

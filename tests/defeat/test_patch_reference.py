@@ -8,7 +8,7 @@ import torch
 
 from defeat import diagnose as dg
 from defeat.data.synthetic import generate, read_synthetic
-from defeat.patch_reference import patch_descriptors, patch_reference, streamed_positional_share
+from defeat.patch_reference import patch_descriptors, streamed_positional_share
 
 
 def test_patch_descriptors_against_a_loop():
@@ -37,7 +37,7 @@ def test_patch_reference_on_a_rendered_pair(tmp_path):
     ts, idx, pos = dg.frame_pairs(len(world), 2)
     images, depths = dg.load_frames(world, idx, (64, 192))
     K = torch.from_numpy(world.K)
-    r = dg._patch_scores(images, depths, K, world, ts, pos)
+    r = dg._patch_scores(images, ts, pos, dg.pair_matches(depths, K, world, ts, pos))
     feats = patch_descriptors(images)
     want = dg.match_scores(feats, depths, K, world, ts, pos)   # the same scores computed on all maps at once
     assert r["positional_share"] == pytest.approx(want["positional_share"], rel=1e-6)
