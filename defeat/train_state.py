@@ -7,7 +7,8 @@
     python -m defeat.train_state grow --checkpoint runs/defeat/checkpoints/last.pt --run runs/local \
         --set model.feat_local=true
 
-``grow`` continues a run with networks that have more parts (``--set model.feat_local=true``): every trained
+``grow`` continues a run with networks that have more parts (``--set model.feat_local=true``) or a wider
+descriptor (``--set model.feat_dims=32``: FeatNet's last projections keep their trained rows): every trained
 weight and its Adam moments as they were, the new parameters at their initialisation (drawn with the run's
 seed), the step and schedule unchanged.
 
@@ -103,6 +104,10 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
 
 
 FEAT = "nets.feat."
+# FeatNet's two last 1x1 projections, the only parameters whose shape model.feat_dims sets: growing the descriptor
+# keeps their trained rows (the old dimensions) and draws the new rows, so a run can widen it without starting
+# over (a 16-d descriptor loses night detail that 32 keep; docs/experiments.md).
+WIDENABLE = (FEAT + "feature_conv.weight", FEAT + "local.conv.weight")
 
 
 def _trainable(cfg: dict) -> list[str]:
@@ -149,12 +154,31 @@ def grown(ck: dict, model_keys: dict) -> dict:
     with torch.random.fork_rng(devices=[]):  # the new parameters' draw is reproducible and leaves the caller's RNG
         torch.manual_seed(int(cfg["seed"]))
         state = DeFeatModel(config).state_dict()
+    widened = {}
     for k, v in ck["model"].items():
-        if k not in state or state[k].shape != v.shape:
+        if k in state and state[k].shape != v.shape and _widens(k, v.shape, state[k].shape):
+            state[k][: v.shape[0]] = v
+            widened[k] = state[k].shape[0]
+        elif k not in state or state[k].shape != v.shape:
             raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
-        state[k] = v
-    optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), _trainable(config))
+        else:
+            state[k] = v
+    new = _trainable(config)
+    optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), new)
+    for j, name in enumerate(new):  # the new rows of a widened projection start without moments
+        if name in widened and j in optimizer["state"]:
+            optimizer["state"][j] = {m: _pad_rows(t, widened[name]) if m in MOMENTS else t
+                                     for m, t in optimizer["state"][j].items()}
     return {**ck, "config": config, "model": state, "optimizer": optimizer}
+
+
+def _widens(name: str, old: torch.Size, new: torch.Size) -> bool:
+    """Whether ``name`` is one of the descriptor's last projections gaining output channels (model.feat_dims)."""
+    return name in WIDENABLE and len(old) == len(new) and old[1:] == new[1:] and new[0] > old[0]
+
+
+def _pad_rows(t: torch.Tensor, rows: int) -> torch.Tensor:
+    return torch.cat([t, t.new_zeros((rows - t.shape[0], *t.shape[1:]))])
 
 
 def _require_new_run(run: Path, cmd: str) -> None:

@@ -321,5 +321,44 @@ def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, t
     assert main(_args(branch, data_root, 6, "model.feat_local=true") + ["--resume"]) == 0
     after = _state(branch / "checkpoints" / "last.pt")
     assert after["step"] == 6 and not torch.equal(after["model"]["nets.feat.local.conv.weight"], grown_w)
-    assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "wider"),
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "narrower"),
                        "--set", "model.feat_dims=4"]) == 2
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "deeper"),
+                       "--set", "model.feat_width=16"]) == 2
+
+
+def test_grow_widens_the_descriptor_keeping_its_trained_rows(straight_run, tmp_path, data_root):
+    """grow --set model.feat_dims: the two last projections keep their trained rows (and moments, the new rows'
+    moments zero), every other weight is unchanged, the unnormalised descriptor's old channels are exactly the
+    trained ones, and the wider run resumes."""
+    from defeat.model import DeFeatModel
+    from defeat.train_state import main as state_main
+
+    src = straight_run / "checkpoints" / "last.pt"
+    branch = tmp_path / "wider"
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(branch), "--set", "model.feat_local=true",
+                       "--set", "model.feat_dims=12"]) == 0
+    a, b = _state(src), _state(branch / "checkpoints" / "last.pt")
+    assert b["config"]["model"]["feat_dims"] == 12
+    w_old, w_new = a["model"]["nets.feat.feature_conv.weight"], b["model"]["nets.feat.feature_conv.weight"]
+    assert w_new.shape[0] == 12 and torch.equal(w_new[:8], w_old) and w_new[8:].abs().sum() > 0
+    for k, v in a["model"].items():
+        if k != "nets.feat.feature_conv.weight":
+            assert torch.equal(v, b["model"][k]), k
+    names_a = [n for n, _ in DeFeatModel(a["config"]).named_parameters()]
+    names_b = [n for n, _ in DeFeatModel(b["config"]).named_parameters()]
+    j, i = names_b.index("nets.feat.feature_conv.weight"), names_a.index("nets.feat.feature_conv.weight")
+    for m in ("exp_avg", "exp_avg_sq"):
+        moment = b["optimizer"]["state"][j][m]
+        assert torch.equal(moment[:8], a["optimizer"]["state"][i][m]) and not moment[8:].any()
+    old_net, new_net = DeFeatModel(a["config"]), DeFeatModel(b["config"])
+    old_net.load_state_dict(a["model"]); new_net.load_state_dict(b["model"])
+    feat_old, feat_new = old_net.nets["feat"].eval(), new_net.nets["feat"].eval()
+    x = torch.rand(1, 3, 32, 48, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        raw = {}
+        for name, net in (("old", feat_old), ("new", feat_new)):
+            net.feature_conv.register_forward_hook(lambda mod, inp, out, name=name: raw.__setitem__(name, out))
+            net(x)
+    assert torch.allclose(raw["new"][:, :8], raw["old"], atol=1e-6)
+    assert main(_args(branch, data_root, 6, "model.feat_local=true", "model.feat_dims=12") + ["--resume"]) == 0
