@@ -45,6 +45,10 @@ class ModelConfig:
     feat_dims: int = 32
     feat_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)  # residual blocks per FeatNet stage (official layout)
     feat_local: bool = False   # FeatNet's full-resolution branch on the contrast-normalised image (not official)
+    # What the local branch sees: "contrast" (the grey image, contrast-normalised) or "orientation" (the
+    # gradients' doubled-angle field, which keeps where edges are and how they run but not which side is the
+    # brighter: lit windows and headlights flip that between day and night; docs/experiments.md).
+    feat_local_input: Literal["contrast", "orientation"] = "contrast"
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
     use_features: bool = True
@@ -78,6 +82,9 @@ class LossConfig:
     known_warp_weight: float = 0.0
     known_warp_night_prob: float = 0.75
     known_warp_max_shift: float = 0.25
+    # Night-styled views also darken with the inverse square of DispNet's (detached) depth: headlights light
+    # what is near (defeat.data.night_style); self-supervised.
+    known_warp_depth_falloff: bool = False
     compile: bool = False               # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
 
 

@@ -11,7 +11,7 @@ from torch import nn
 
 from .config import DEFAULTS
 from .data.night_style import NightStyle, night_style
-from .geometry import invert_transform, pose_vec_to_mat
+from .geometry import disp_to_depth, invert_transform, pose_vec_to_mat
 from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
 from .losses.objective import LossConfig, defeat_objective
@@ -25,7 +25,7 @@ def net_config(cfg: dict) -> NetConfig:
                      feat_dims=m["feat_dims"], pose_trans_scale=m["pose_trans_scale"],
                      pose_rot_scale=m["pose_rot_scale"], use_features=m["use_features"],
                      pretrained=m["pretrained"], feat_blocks=tuple(m["feat_blocks"]),
-                     feat_local=m["feat_local"])
+                     feat_local=m["feat_local"], feat_local_input=m["feat_local_input"])
 
 
 def loss_config(cfg: dict) -> LossConfig:
@@ -95,7 +95,8 @@ class DeFeatModel(nn.Module):
             # One FeatNet call over all 3B frames (eq. 3), and the B warped views of the targets.
             stack = net_in.flatten(0, 1)
             if known:
-                M, views = self.warped_views(images[:, 1], generator)
+                depth = disp_to_depth(disps[0], lc.min_depth, lc.max_depth)[1] if lc.known_warp_depth_falloff else None
+                M, views = self.warped_views(images[:, 1], generator, depth)
                 stack = torch.cat([stack, views])
             f = self.nets["feat"](stack)
             feats = {k: f[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
@@ -112,14 +113,17 @@ class DeFeatModel(nn.Module):
             out["loss"] = out["loss"] + self.cross_cfg["weight"] * out["cross_domain"]
         return out
 
-    def warped_views(self, images: torch.Tensor, generator: torch.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Random known warps (B, 2, 3) of (B, 3, h, w) frames and the night-style warped views."""
+    def warped_views(self, images: torch.Tensor, generator: torch.Generator | None,
+                     depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Random known warps (B, 2, 3) of (B, 3, h, w) frames and the night-style warped views; with their
+        depth (B, 1, h, w) the views' light also falls with distance (``loss.known_warp_depth_falloff``)."""
         g = generator if generator is not None and generator.device.type == "cpu" else \
             torch.Generator().manual_seed(int(torch.randint(2**62, (1,))))
         B, _, h, w = images.shape
         M = random_similarity(B, h, w, g, WarpRange(max_shift=self.loss_cfg.known_warp_max_shift))
         style = NightStyle(prob=self.loss_cfg.known_warp_night_prob)
-        return M, night_style(warp_image(images, M), g, style)
+        warped_depth = None if depth is None else warp_image(depth.detach(), M).clamp(min=self.loss_cfg.min_depth)
+        return M, night_style(warp_image(images, M), g, style, warped_depth)
 
     def cross_domain(self, cross: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Cross-domain contrastive loss of a batch of aligned pairs (one FeatNet call for both runs)."""

@@ -10,6 +10,10 @@ Order of operations follows the image formation: scene radiance is scaled by the
 (exposure, fall-off, colour cast), glare is added in the optics, the lens blurs, the sensor adds
 shot noise (variance proportional to the signal) and read noise, and the camera applies its tone
 curve (gamma) last.
+
+Given the frame's depth (in training, the network's own prediction: self-supervised), the headlight light
+also falls with the inverse square of the distance, as it does at night: near surfaces stay lit, the far
+street and the sky go dark, which an image-space lobe alone cannot do.
 """
 from __future__ import annotations
 
@@ -35,6 +39,10 @@ class NightStyle:
     blur_sigma: tuple[float, float] = (0.0, 1.2)   # px
     shot_noise: tuple[float, float] = (0.0, 0.02)  # variance per unit signal
     read_noise: tuple[float, float] = (0.0, 0.03)  # std
+    # With a depth map: light (reach / depth)^2, capped at 1, the reach a fraction of the frame's median
+    # depth (monocular depth has no metric scale), on top of an ambient floor.
+    reach: tuple[float, float] = (0.3, 1.5)
+    ambient: tuple[float, float] = (0.02, 0.3)
 
 
 def _u(g: torch.Generator, shape: tuple[int, ...], lo: float, hi: float) -> torch.Tensor:
@@ -51,6 +59,17 @@ def _falloff(B: int, H: int, W: int, g: torch.Generator, floor: tuple[float, flo
     a = _u(g, (B, 1, 1), *floor)
     lobe = torch.exp(-((u - u0) / su) ** 2 - ((v - v0) / sv) ** 2)
     return (a + (1 - a) * lobe)[:, None]
+
+
+def depth_falloff(depth: torch.Tensor, g: torch.Generator, reach: tuple[float, float],
+                  ambient: tuple[float, float]) -> torch.Tensor:
+    """(B, 1, H, W) share of the light reaching each pixel of depth (B, 1, H, W) > 0 (CPU): the inverse-square
+    law ``min(1, (r / depth)^2)`` with ``r`` drawn as a fraction of each frame's median depth, over an
+    ambient floor ``a``: ``a + (1 - a) * min(1, (r / depth)^2)``."""
+    B = depth.shape[0]
+    r = depth.flatten(1).median(dim=1).values.view(B, 1, 1, 1) * _u(g, (B, 1, 1, 1), *reach)
+    a = _u(g, (B, 1, 1, 1), *ambient)
+    return a + (1 - a) * (r / depth.clamp(min=1e-6)).pow(2).clamp(max=1.0)
 
 
 def _glare(B: int, H: int, W: int, g: torch.Generator, n_max: int, amp: tuple[float, float]) -> torch.Tensor:
@@ -82,13 +101,16 @@ def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torc
     return y.view(B, C, H, W)
 
 
-def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = NightStyle()) -> torch.Tensor:
+def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = NightStyle(),
+                depth: torch.Tensor | None = None) -> torch.Tensor:
     """Random night-style version of each image.
 
     Args:
         images: (B, 3, H, W) in [0, 1] (CPU or GPU; the draws are made on the CPU generator).
         g: CPU generator for every random choice.
         cfg: the ranges.
+        depth: (B, 1, H, W) depth of the images (any one scale per frame), or None: no inverse-square fall-off
+            (and the same draws as before it existed).
     Returns:
         (B, 3, H, W) in [0, 1].
     """
@@ -99,6 +121,8 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     gain = torch.exp(_u(g, (B, 1, 1, 1), float(lo), float(hi)))
     tint = _u(g, (B, 3, 1, 1), 1 - cfg.tint, 1 + cfg.tint)
     light = gain * tint * _falloff(B, H, W, g, cfg.falloff_floor)
+    if depth is not None:
+        light = light * depth_falloff(depth.detach().float().cpu(), g, cfg.reach, cfg.ambient)
     light = dark * light + (1 - dark) * _u(g, (B, 1, 1, 1), 0.7, 1.2)   # day-like samples: exposure jitter only
     glare = dark * _glare(B, H, W, g, cfg.glare_max, cfg.glare_amp)
     x = images * light.to(dev) + glare.to(dev)

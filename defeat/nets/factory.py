@@ -24,7 +24,7 @@ class NetConfig:
     ImageNet ResNet file for DispNet's encoder (width 64 only); pose_pretrained: the same for PoseNet, defaulting
     to ``pretrained`` when both encoders have the same depth. None = from scratch. feat_blocks: residual blocks
     in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model). feat_local: FeatNet's
-    full-resolution branch on the contrast-normalised image (:class:`FeatNet`).
+    full-resolution branch, and feat_local_input what it sees (:class:`FeatNet`).
     """
 
     num_layers: int = ModelConfig.num_layers
@@ -39,6 +39,7 @@ class NetConfig:
     pose_pretrained: str | Path | None = None
     feat_blocks: tuple[int, int, int, int] = ModelConfig.feat_blocks
     feat_local: bool = ModelConfig.feat_local
+    feat_local_input: str = ModelConfig.feat_local_input
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:
@@ -51,7 +52,8 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
         "pose": PoseNet(cfg.pose_num_layers, cfg.width, cfg.pose_trans_scale, cfg.pose_rot_scale),
     })
     if cfg.use_features:
-        nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local)
+        nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local,
+                               cfg.feat_local_input)
 
     pose_weights = cfg.pose_pretrained
     if pose_weights is None and cfg.pretrained is not None and cfg.pose_num_layers == cfg.num_layers:

@@ -13,11 +13,15 @@ Layout of the official DeFeat-Net FeatNet (a PSMNet-style feature extractor), wi
 Upsampling is bilinear with align_corners=True as in the official code (so its checkpoints behave the same).
 
 Optional local branch (``local_branch``, not in the official code): three 3x3 ConvBlocks at full resolution on
-the locally contrast-normalised grey image (:func:`local_contrast`), projected to n by a 1x1 convolution
+the locally contrast-normalised grey image (:func:`local_contrast`) or on the normalised doubled-angle field of
+its gradients (:func:`local_orientation`, ``local_input="orientation"``), projected to n by a 1x1 convolution
 (initialised at ``LOCAL_INIT_STD``) and added before the normalisation. Why: the context path reaches full resolution only through
 upsampling, and the low-contrast texture that tells a point from its neighbours a few pixels away (road,
 walls, night) is small beside the context activations; contrast normalisation also takes out the local gain
-and offset that separate day from night. It can be added to a trained FeatNet (``defeat.train_state grow``).
+and offset that separate day from night. Between day and night the brighter side of an edge often changes
+(a window dark by day is lit by night, the far street goes black behind a lit car), and a branch that sees the
+grey values learns their polarity; the doubled-angle field keeps an edge's place and direction and drops its
+polarity. It can be added to a trained FeatNet (``defeat.train_state grow``).
 """
 from __future__ import annotations
 
@@ -49,6 +53,29 @@ def local_contrast(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LCN_E
     mu = F.avg_pool2d(g, **pool)
     var = (F.avg_pool2d(g * g, **pool) - mu * mu).clamp(min=0.0)
     return (g - mu) / torch.sqrt(var + eps ** 2)
+
+
+SOBEL_X = ((-1.0, 0.0, 1.0), (-2.0, 0.0, 2.0), (-1.0, 0.0, 1.0))
+
+
+def local_orientation(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LCN_EPS) -> torch.Tensor:
+    """(B, 3, H, W) image in [0, 1] -> (B, 2, H, W) doubled-angle gradient field, locally normalised.
+
+    With the grey image's Sobel gradient (gx, gy) / 8 (replicated border) and ``m = |g|``, the field is
+    ``(gx^2 - gy^2, 2 gx gy) / m`` (the gradient's angle doubled, at its magnitude: unchanged when the image is
+    inverted), divided by ``sqrt(mean(m^2) + eps^2)`` over a square window clipped at the border (unchanged by a
+    gain).
+    """
+    g = F.pad(x.mean(dim=1, keepdim=True), (1, 1, 1, 1), mode="replicate")
+    kx = torch.tensor(SOBEL_X, dtype=x.dtype, device=x.device).view(1, 1, 3, 3) / 8
+    gx, gy = F.conv2d(g, kx), F.conv2d(g, kx.transpose(2, 3))
+    m2 = gx * gx + gy * gy
+    field = torch.cat([gx * gx - gy * gy, 2 * gx * gy], dim=1) / torch.sqrt(m2 + eps ** 4)
+    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
+    return field / torch.sqrt(F.avg_pool2d(m2, **pool) + eps ** 2)
+
+
+LOCAL_INPUTS = {"contrast": (local_contrast, 1), "orientation": (local_orientation, 2)}
 
 
 class PyramidPool(nn.Module):
@@ -85,15 +112,20 @@ class FeatNet(nn.Module):
         n_dims: descriptor dimension n.
         width: base channels w (official 32); all stages scale with it.
         blocks: residual blocks in layer1..layer4 (official (3, 16, 3, 3)).
-        local_branch: add the full-resolution branch on the contrast-normalised image (module docstring).
+        local_branch: add the full-resolution branch (module docstring).
+        local_input: what the branch sees, "contrast" (:func:`local_contrast`) or "orientation"
+            (:func:`local_orientation`).
     """
 
     def __init__(self, n_dims: int = 32, width: int = 32, blocks: tuple[int, int, int, int] = STAGE_BLOCKS,
-                 local_branch: bool = False) -> None:
+                 local_branch: bool = False, local_input: str = "contrast") -> None:
         super().__init__()
         if n_dims < 1 or width < 1 or len(blocks) != 4 or min(blocks) < 1:
             raise ValueError(f"FeatNet: need n_dims >= 1, width >= 1 and four stage block counts >= 1, "
                              f"got n_dims={n_dims}, width={width}, blocks={blocks}")
+        if local_input not in LOCAL_INPUTS:
+            raise ValueError(f"FeatNet: local_input must be one of {sorted(LOCAL_INPUTS)}, got {local_input!r}")
+        self.local_input, local_ch = LOCAL_INPUTS[local_input]
         self.n_dims, self.width = n_dims, width
         w = width
         c2, c4 = scaled_channels(64, w, 32), scaled_channels(128, w, 32)
@@ -118,7 +150,7 @@ class FeatNet(nn.Module):
         self.local = None
         if local_branch:
             self.local = nn.Sequential(OrderedDict([
-                ("block1", ConvBlock(1, w, 3)), ("block2", ConvBlock(w, w, 3)), ("block3", ConvBlock(w, w, 3)),
+                ("block1", ConvBlock(local_ch, w, 3)), ("block2", ConvBlock(w, w, 3)), ("block3", ConvBlock(w, w, 3)),
                 ("conv", nn.Conv2d(w, n_dims, kernel_size=1, bias=False)),
             ]))
             nn.init.normal_(self.local.conv.weight, std=LOCAL_INIT_STD)
@@ -142,5 +174,5 @@ class FeatNet(nn.Module):
         out = self.last_conv(fused) + skip
         out = self.feature_conv(_upsample_like(out, x))
         if self.local is not None:
-            out = out + self.local(local_contrast(x))
+            out = out + self.local(self.local_input(x))
         return F.normalize(out, p=2, dim=1)

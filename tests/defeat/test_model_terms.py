@@ -36,6 +36,21 @@ def test_known_warp_term_is_added_and_trains_featnet():
     assert all(p.grad is None for p in m.nets["disp"].parameters())  # the term is FeatNet's alone
 
 
+def test_depth_falloff_views_use_the_detached_predicted_depth():
+    """loss.known_warp_depth_falloff: the night views darken with DispNet's depth, whose gradient the known-warp
+    term does not carry (it stays FeatNet's alone); without the option the views are unchanged."""
+    images, K = _batch()
+    m = _model(known_warp_weight=0.5, known_warp_depth_falloff=True)
+    out = m(images, K, generator=torch.Generator().manual_seed(1))
+    out["known_warp"].backward()
+    assert all(p.grad is None for p in m.nets["disp"].parameters())
+    depth = torch.full((2, 1, 64, 96), 2.0)
+    depth[..., 48:] = 60.0
+    plain = m.warped_views(images[:, 1], torch.Generator().manual_seed(2))[1]
+    lit = m.warped_views(images[:, 1], torch.Generator().manual_seed(2), depth)[1]
+    assert not torch.equal(plain, lit)
+
+
 def test_paper_objective_has_no_known_warp_term():
     images, K = _batch()
     out = _model()(images, K, generator=torch.Generator().manual_seed(1))

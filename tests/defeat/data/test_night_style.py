@@ -44,3 +44,35 @@ def test_blur_matches_scipy_with_nearest_border():
 def test_blur_with_zero_sigma_is_the_identity():
     x = _img(5)
     assert torch.allclose(gaussian_blur(x, torch.zeros(3)), x, atol=1e-6)
+
+
+def test_depth_falloff_is_the_inverse_square_law_over_the_ambient_floor():
+    """Against a float64 loop: a + (1 - a) min(1, (r / d)^2) with r = fraction * median depth, per frame."""
+    from defeat.data.night_style import depth_falloff
+
+    d = 0.5 + 30 * torch.rand(2, 1, 6, 7, generator=torch.Generator().manual_seed(0))
+    out = depth_falloff(d, torch.Generator().manual_seed(4), (0.3, 1.5), (0.02, 0.3))
+    g = torch.Generator().manual_seed(4)
+    frac = 0.3 + 1.2 * torch.rand((2, 1, 1, 1), generator=g)
+    amb = 0.02 + 0.28 * torch.rand((2, 1, 1, 1), generator=g)
+    for b in range(2):
+        vals = sorted(d[b].flatten().double().tolist())
+        med = vals[(len(vals) - 1) // 2]  # torch's median: the lower of the two middle values
+        r, a = med * float(frac[b]), float(amb[b])
+        for i in range(6):
+            for j in range(7):
+                ref = a + (1 - a) * min(1.0, (r / float(d[b, 0, i, j])) ** 2)
+                assert abs(float(out[b, 0, i, j]) - ref) < 1e-5
+
+
+def test_depth_darkens_the_far_scene_and_leaves_the_default_draws_alone():
+    x = torch.full((8, 3, 24, 40), 0.6)
+    quiet = dict(glare_max=0, shot_noise=(0.0, 0.0), read_noise=(0.0, 0.0), gamma=(1.0, 1.0), prob=1.0)
+    depth = torch.ones(8, 1, 24, 40)
+    depth[:, :, :, 20:] = 40.0                     # right half far away
+    lit = night_style(x, torch.Generator().manual_seed(5), NightStyle(**quiet), depth)
+    assert lit[..., 20:].mean() < 0.5 * lit[..., :20].mean()
+    # without depth, the output is what it was before the option existed (the same draws; sum pinned from
+    # the code before it, so committed runs resume with the same known-warp views)
+    a = night_style(_img(), torch.Generator().manual_seed(6))
+    assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3

@@ -176,6 +176,49 @@ def test_local_contrast_against_brute_force_window() -> None:
     assert torch.allclose(local_contrast(0.3 * x + 0.1, 5, 1e-6), local_contrast(x, 5, 1e-6), atol=1e-3)
 
 
+def test_local_orientation_against_brute_force_and_its_invariances() -> None:
+    """The doubled-angle field by float64 loops (Sobel on the replicated border, window clipped to the image);
+    unchanged by inverting the image (polarity) and, up to eps, by a gain and offset."""
+    import numpy as np
+
+    from defeat.nets.feat_net import local_orientation
+
+    x = torch.rand(1, 3, 9, 11, generator=torch.Generator().manual_seed(1))
+    got = local_orientation(x, window=5, eps=1e-3)[0].double().numpy()
+    g = np.pad(x[0].double().mean(0).numpy(), 1, mode="edge")
+    H, W = 9, 11
+    gx, gy = np.zeros((H, W)), np.zeros((H, W))
+    for v in range(H):
+        for u in range(W):
+            p = g[v:v + 3, u:u + 3]
+            gx[v, u] = ((p[:, 2] - p[:, 0]) * [1, 2, 1]).sum() / 8
+            gy[v, u] = ((p[2, :] - p[0, :]) * [1, 2, 1]).sum() / 8
+    m2 = gx ** 2 + gy ** 2
+    want = np.zeros((2, H, W))
+    for v in range(H):
+        for u in range(W):
+            rms = np.sqrt(m2[max(0, v - 2):v + 3, max(0, u - 2):u + 3].mean() + 1e-6)
+            mag = np.sqrt(m2[v, u] + 1e-12)
+            want[:, v, u] = [(gx[v, u] ** 2 - gy[v, u] ** 2) / mag / rms, 2 * gx[v, u] * gy[v, u] / mag / rms]
+    assert np.allclose(got, want, atol=1e-4)
+    assert torch.allclose(local_orientation(1 - x), local_orientation(x), atol=1e-5)
+    assert torch.allclose(local_orientation(0.3 * x + 0.1, 5, 1e-6), local_orientation(x, 5, 1e-6), atol=1e-3)
+
+
+def test_featnet_orientation_branch_sees_no_polarity() -> None:
+    """local_input="orientation": the branch's output is the same for an image and its negative."""
+    torch.manual_seed(0)
+    net = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True, local_input="orientation").eval()
+    x = _images(2, 32, 48)
+    from defeat.nets.feat_net import local_orientation
+    with torch.no_grad():
+        a, b = net.local(local_orientation(x)), net.local(local_orientation(1 - x))
+    assert a.abs().sum() > 0 and torch.allclose(a, b, atol=1e-5)
+    assert net(x).shape == (2, 6, 32, 48)
+    with pytest.raises(ValueError, match="local_input"):
+        FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True, local_input="colour")
+
+
 def test_featnet_local_branch_adds_to_the_plain_net_and_learns() -> None:
     """With the plain net's weights, the branch's projection (at LOCAL_INIT_STD) is what changes the output;
     with it zeroed the output is the plain net's; gradients reach every part of the branch."""
