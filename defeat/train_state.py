@@ -106,7 +106,7 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
 FEAT = "nets.feat."
 # FeatNet's two last 1x1 projections, the only parameters whose shape model.feat_dims sets: growing the descriptor
 # keeps their trained rows (the old dimensions) and draws the new rows, so a run can widen it without starting
-# over (a 16-d descriptor loses night detail that 32 keep; docs/experiments.md).
+# over.
 WIDENABLE = (FEAT + "feature_conv.weight", FEAT + "local.conv.weight")
 
 
@@ -156,13 +156,13 @@ def grown(ck: dict, model_keys: dict) -> dict:
         state = DeFeatModel(config).state_dict()
     widened = {}
     for k, v in ck["model"].items():
-        if k in state and state[k].shape != v.shape and _widens(k, v.shape, state[k].shape):
+        if k in state and state[k].shape == v.shape:
+            state[k] = v
+        elif k in state and _widens(k, v.shape, state[k].shape):
             state[k][: v.shape[0]] = v
             widened[k] = state[k].shape[0]
-        elif k not in state or state[k].shape != v.shape:
-            raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
         else:
-            state[k] = v
+            raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
     new = _trainable(config)
     optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), new)
     for j, name in enumerate(new):  # the new rows of a widened projection start without moments

@@ -49,10 +49,14 @@ def local_contrast(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LCN_E
     The window is clipped at the border (its mean and variance over the pixels inside the image).
     """
     g = x.mean(dim=1, keepdim=True)
-    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
-    mu = F.avg_pool2d(g, **pool)
-    var = (F.avg_pool2d(g * g, **pool) - mu * mu).clamp(min=0.0)
+    mu = _window_mean(g, window)
+    var = (_window_mean(g * g, window) - mu * mu).clamp(min=0.0)
     return (g - mu) / torch.sqrt(var + eps ** 2)
+
+
+def _window_mean(t: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean of (B, C, H, W) over each pixel's square window, clipped at the border (the pixels inside the image)."""
+    return F.avg_pool2d(t, kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
 
 
 SOBEL_X = ((-1.0, 0.0, 1.0), (-2.0, 0.0, 2.0), (-1.0, 0.0, 1.0))
@@ -71,8 +75,7 @@ def local_orientation(x: torch.Tensor, window: int = LCN_WINDOW, eps: float = LC
     gx, gy = F.conv2d(g, kx), F.conv2d(g, kx.transpose(2, 3))
     m2 = gx * gx + gy * gy
     field = torch.cat([gx * gx - gy * gy, 2 * gx * gy], dim=1) / torch.sqrt(m2 + eps ** 4)
-    pool = dict(kernel_size=window, stride=1, padding=window // 2, count_include_pad=False)
-    return field / torch.sqrt(F.avg_pool2d(m2, **pool) + eps ** 2)
+    return field / torch.sqrt(_window_mean(m2, window) + eps ** 2)
 
 
 LOCAL_INPUTS = {"contrast": (local_contrast, 1), "orientation": (local_orientation, 2)}
