@@ -62,6 +62,8 @@ class LossConfig:
     alpha: float = 0.85
     smooth_weight: float = 0.001
     margin: float = 0.5
+    # Positives closer than this in descriptor space are left alone (0: the paper's d^2 / 2 on every positive).
+    positive_margin: float = 0.0
     n_negatives: int = 10
     max_positives: int = 15000
     mining: Literal["global", "local", "global+local"] = "global+local"

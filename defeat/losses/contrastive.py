@@ -59,8 +59,11 @@ def _features_at(feats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
 
 def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: torch.Tensor,
                           tgt_pix: torch.Tensor, pos_valid: torch.Tensor, neg_pix: torch.Tensor,
-                          neg_valid: torch.Tensor, margin: float = 0.5) -> ContrastiveTerms:
-    """Positive term ``d^2 / 2`` and negative term ``max(0, m - d)^2 / 2``, ``d = ||f1 - f2||``.
+                          neg_valid: torch.Tensor, margin: float = 0.5,
+                          positive_margin: float = 0.0) -> ContrastiveTerms:
+    """Positive term ``max(0, d - m_p)^2 / 2`` and negative term ``max(0, m - d)^2 / 2``, ``d = ||f1 - f2||``.
+
+    With ``m_p = 0`` (the paper's eq. 7) the positive term is ``d^2 / 2``.
 
     Args:
         f_src: (B, n, H, W) features of frame t (F_t).
@@ -72,6 +75,8 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
         neg_pix: (B, P, N, 2) negatives in frame t+k paired with ``p1`` of the same row.
         neg_valid: (B, P, N) bool; negatives of invalid positives are ignored too.
         margin: m.
+        positive_margin: m_p; positives closer than this pull no further (a double-margin contrastive loss:
+            the constant pull of eq. 7 on every positive favours smooth descriptors).
     Returns:
         :class:`ContrastiveTerms` (sums are over valid pairs; counts as float tensors).
     """
@@ -83,8 +88,12 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
     pos_w = pos_valid.to(f1.dtype)
     neg_w = (neg_valid & pos_valid[:, :, None]).to(f1.dtype)
 
-    # 0.5 d^2 straight from the squared norm: no sqrt, so no infinite gradient at d = 0.
-    pos_terms = 0.5 * ((f1 - f2) ** 2).sum(dim=-1)[..., 0]
+    d2_pos = ((f1 - f2) ** 2).sum(dim=-1)[..., 0]
+    if positive_margin > 0:
+        pos_terms = 0.5 * (d2_pos.clamp(min=1e-12).sqrt() - positive_margin).clamp(min=0.0) ** 2
+    else:
+        # 0.5 d^2 straight from the squared norm: no sqrt, so no infinite gradient at d = 0.
+        pos_terms = 0.5 * d2_pos
     d_neg = ((f1 - fn) ** 2).sum(dim=-1).clamp(min=1e-12).sqrt()
     neg_terms = 0.5 * (margin - d_neg).clamp(min=0.0) ** 2
 

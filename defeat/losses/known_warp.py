@@ -78,7 +78,8 @@ def warp_image(images: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
 
 def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.Tensor, max_positives: int,
                            n_negatives: int, margin: float, mining: str, local_radius: tuple[float, float],
-                           global_min_dist: float, generator: torch.Generator | None) -> ContrastiveTerms:
+                           global_min_dist: float, generator: torch.Generator | None,
+                           positive_margin: float = 0.0) -> ContrastiveTerms:
     """Eq. 7-8 between features of frames and of their warped views.
 
     Args:
@@ -97,4 +98,5 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
     src_pix = src.gather(1, order[..., None].expand(-1, -1, 2))
     tgt_pix = q.gather(1, order[..., None].expand(-1, -1, 2)).to(f_src.dtype)
     neg_pix, neg_valid = mine_negatives(tgt_pix, H, W, n_negatives, mining, generator, local_radius, global_min_dist)
-    return pixelwise_contrastive(f_src, f_warp, src_pix, tgt_pix, pos_valid, neg_pix, neg_valid, margin)
+    return pixelwise_contrastive(f_src, f_warp, src_pix, tgt_pix, pos_valid, neg_pix, neg_valid, margin,
+                                 positive_margin)

@@ -9,7 +9,8 @@ from defeat.geometry import bilinear_sample
 from defeat.losses.contrastive import pixelwise_contrastive
 
 
-def _brute_force(F1: np.ndarray, F2: np.ndarray, Y: np.ndarray, m: float) -> tuple[float, int, float, int]:
+def _brute_force(F1: np.ndarray, F2: np.ndarray, Y: np.ndarray, m: float,
+                 m_pos: float = 0.0) -> tuple[float, int, float, int]:
     """Eq. 8 literally: sum over every pixel pair (p1, p2) of l(Y(p1, p2), F1(p1), F2(p2))."""
     n, H, W = F1.shape
     pos, neg, n_pos, n_neg = 0.0, 0.0, 0, 0
@@ -20,7 +21,7 @@ def _brute_force(F1: np.ndarray, F2: np.ndarray, Y: np.ndarray, m: float) -> tup
                 continue
             d = np.linalg.norm(F1[:, i1 // W, i1 % W] - F2[:, i2 // W, i2 % W])
             if y == 1:
-                pos += 0.5 * d ** 2
+                pos += 0.5 * max(0.0, d - m_pos) ** 2
                 n_pos += 1
             else:
                 neg += 0.5 * max(0.0, m - d) ** 2
@@ -68,6 +69,39 @@ def test_contrastive_equals_brute_force_over_label_mask():
     # float coordinates at pixel centres give the same numbers as integer look-ups
     tf = pixelwise_contrastive(F1, F2, src.double(), tgt.double(), pos_valid, neg, neg_valid, margin=m)
     assert tf.loss.item() == pytest.approx(t.loss.item(), abs=1e-12)
+
+
+def test_positive_margin_equals_brute_force_and_spares_close_positives():
+    H, W, m = 4, 5, 1.2
+    F1, F2, src, tgt, neg, si, ti, ni = _case(H=H, W=W)
+    pv = torch.ones(1, 6, dtype=torch.bool)
+    nv = torch.ones(1, 6, 3, dtype=torch.bool)
+    Y = -np.ones((H * W, H * W), int)
+    for p in range(6):
+        Y[si[p], ti[p]] = 1
+        for j in range(3):
+            Y[si[p], ni[p, j]] = 0
+    d = (F1[0, :, src[0, :, 1], src[0, :, 0]] - F2[0, :, tgt[0, :, 1], tgt[0, :, 0]]).norm(dim=0)
+    m_pos = float(d.median())   # about half the positives inside the margin, half outside
+    pos, n_pos, negs, n_neg = _brute_force(F1[0].numpy(), F2[0].numpy(), Y, m, m_pos)
+    t = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m, positive_margin=m_pos)
+    assert t.pos_sum.item() == pytest.approx(pos, abs=1e-9) and t.neg_sum.item() == pytest.approx(negs, abs=1e-9)
+    assert 0 < t.pos_sum.item() < pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m).pos_sum.item()
+    # positives inside the margin get no gradient
+    a = F1.clone().requires_grad_()
+    pixelwise_contrastive(a, F2, src, tgt, pv, neg, torch.zeros_like(nv), margin=m, positive_margin=m_pos).pos_sum.backward()
+    g = a.grad[0, :, src[0, :, 1], src[0, :, 0]].norm(dim=0)
+    assert bool((g[d < m_pos] == 0).all()) and bool((g[d > m_pos] > 0).all())
+
+
+def test_positive_margin_gradients():
+    F1, F2, src, tgt, neg, *_ = _case(seed=3, H=3, W=4, n=2, P=4, N=2)
+    F1.requires_grad_()
+    F2.requires_grad_()
+    pv = torch.ones(1, 4, dtype=torch.bool)
+    nv = torch.ones(1, 4, 2, dtype=torch.bool)
+    fn = lambda a, b: pixelwise_contrastive(a, b, src, tgt.double(), pv, neg, nv, margin=2.0, positive_margin=0.3).loss
+    assert torch.autograd.gradcheck(fn, (F1, F2))
 
 
 def test_contrastive_subpixel_targets_use_bilinear_features():

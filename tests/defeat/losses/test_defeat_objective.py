@@ -206,3 +206,21 @@ def test_same_pixel_negative_penalises_a_code_of_position_and_nothing_without_mo
     # no motion: every same-pixel negative is invalid and the loss is unchanged, bit for bit
     still = {k: torch.eye(4)[None] for k in (-1, 1)}
     assert torch.equal(contrastive(still, same_pixel_negative=True), contrastive(still))
+
+
+def test_positive_margin_reaches_the_video_positives():
+    """loss.positive_margin: positives closer than it add nothing, so a margin above every positive distance
+    leaves the negatives' mean alone, and 0 is the paper's loss bit for bit."""
+    images, disps, poses, K = _scene()
+    H, W = images[0].shape[-2:]
+    code = {k: _positional_code(H, W) for k in KEYS}
+
+    def contrastive(**kw):
+        cfg = LossConfig(local_radius=(1.0, 10.0), global_min_dist=10.0, automask=False, **kw)
+        return defeat_objective(images, disps, poses, K, code, cfg, torch.Generator().manual_seed(0))["contrastive"]
+
+    paper = contrastive()
+    assert torch.equal(contrastive(positive_margin=0.0), paper)
+    spared = contrastive(positive_margin=3.0)   # descriptors are unit vectors: every distance is at most 2
+    assert 0 < spared < paper
+    assert contrastive(positive_margin=0.05) > spared

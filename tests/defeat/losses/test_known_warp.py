@@ -77,6 +77,9 @@ def test_contrastive_is_zero_on_positives_when_the_view_is_the_warped_map():
     # The same map unwarped (a positional code's answer) pays on every positive.
     wrong = known_warp_contrastive(f, f, M, 200, 6, 0.5, "global+local", (2.0, 8.0), 8.0, _gen(5))
     assert wrong.pos_sum / wrong.n_pos > 0.5
+    # positive_margin: a positive pays only beyond it (distances of unit vectors are at most 2)
+    spared = known_warp_contrastive(f, f, M, 200, 6, 0.5, "global+local", (2.0, 8.0), 8.0, _gen(5), positive_margin=2.0)
+    assert spared.pos_sum == 0 and torch.equal(spared.neg_sum, wrong.neg_sum)
 
 
 def test_positives_land_inside_the_view_and_match_a_brute_force_sum():
