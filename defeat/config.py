@@ -83,6 +83,10 @@ class LossConfig:
     # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
     known_warp_weight: float = 0.0
     known_warp_night_prob: float = 0.75
+    # Scales the night-styled view's blur and sensor noise (sigma and std; 1: defeat.data.night_style's ranges,
+    # whose shot noise is several times the rendered night's): the positives' pull on noise-amplified fine detail
+    # shrinks the full-resolution branch in favour of the smooth context path.
+    known_warp_degrade: float = 1.0
     known_warp_max_shift: float = 0.25
     # Night-styled views also darken with the inverse square of DispNet's (detached) depth: headlights light
     # what is near (defeat.data.night_style); self-supervised.

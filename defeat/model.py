@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from .config import DEFAULTS
-from .data.night_style import NightStyle, night_style
+from .data.night_style import NightStyle, degraded, night_style
 from .geometry import disp_to_depth, invert_transform, pose_vec_to_mat
 from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
@@ -121,7 +121,7 @@ class DeFeatModel(nn.Module):
             torch.Generator().manual_seed(int(torch.randint(2**62, (1,))))
         B, _, h, w = images.shape
         M = random_similarity(B, h, w, g, WarpRange(max_shift=self.loss_cfg.known_warp_max_shift))
-        style = NightStyle(prob=self.loss_cfg.known_warp_night_prob)
+        style = degraded(NightStyle(prob=self.loss_cfg.known_warp_night_prob), self.loss_cfg.known_warp_degrade)
         warped_depth = None if depth is None else warp_image(depth.detach(), M).clamp(min=self.loss_cfg.min_depth)
         return M, night_style(warp_image(images, M), g, style, warped_depth)
 

@@ -17,7 +17,7 @@ street and the sky go dark, which an image-space lobe alone cannot do.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +43,15 @@ class NightStyle:
     # depth (monocular depth has no metric scale), on top of an ambient floor.
     reach: tuple[float, float] = (0.3, 1.5)
     ambient: tuple[float, float] = (0.02, 0.3)
+
+
+def degraded(cfg: NightStyle, s: float) -> NightStyle:
+    """``cfg`` with its blur and noise scaled by ``s`` (blur sigma and noise std times s; 0: a sharp,
+    noiseless view). The draws stay the same in number, so every other random choice is unchanged."""
+    if s < 0:
+        raise ValueError(f"degradation scale must be >= 0, got {s}")
+    return replace(cfg, blur_sigma=tuple(s * b for b in cfg.blur_sigma),
+                   shot_noise=tuple(s * s * v for v in cfg.shot_noise), read_noise=tuple(s * r for r in cfg.read_noise))
 
 
 def _u(g: torch.Generator, shape: tuple[int, ...], lo: float, hi: float) -> torch.Tensor:

@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from defeat.data.night_style import NightStyle, gaussian_blur, night_style
+from defeat.data.night_style import NightStyle, degraded, gaussian_blur, night_style
 
 
 def _img(seed=0, B=3, H=24, W=40):
@@ -76,3 +77,22 @@ def test_depth_darkens_the_far_scene_and_leaves_the_default_draws_alone():
     # the code before it, so committed runs resume with the same known-warp views)
     a = night_style(_img(), torch.Generator().manual_seed(6))
     assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3
+
+
+def test_degraded_scales_blur_and_noise_and_nothing_else():
+    x = _img(4)
+    base = NightStyle()
+    assert degraded(base, 1.0) == base
+    half = degraded(base, 0.5)
+    assert half.blur_sigma == (0.0, 0.6) and half.read_noise == (0.0, 0.015)
+    assert np.allclose(half.shot_noise, (0.0, 0.005)) and half.gain == base.gain and half.prob == base.prob
+    # s = 0: the same lighting, glare and gamma draws, no blur and no noise: the view is a pure function of the
+    # lighting, so two generators that differ only after the lighting draws agree
+    sharp = night_style(x, torch.Generator().manual_seed(5), degraded(base, 0.0))
+    quiet = NightStyle(blur_sigma=(0.0, 0.0), shot_noise=(0.0, 0.0), read_noise=(0.0, 0.0))
+    assert torch.equal(sharp, night_style(x, torch.Generator().manual_seed(5), quiet))
+    noisy = night_style(x, torch.Generator().manual_seed(5), base)
+    lo = night_style(x, torch.Generator().manual_seed(5), degraded(base, 0.3))
+    assert (lo - sharp).abs().mean() < (noisy - sharp).abs().mean()
+    with pytest.raises(ValueError):
+        degraded(base, -1.0)
