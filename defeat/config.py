@@ -87,6 +87,9 @@ class LossConfig:
     # whose shot noise is several times the rendered night's): the positives' pull on noise-amplified fine detail
     # shrinks the full-resolution branch in favour of the smooth context path.
     known_warp_degrade: float = 1.0
+    # What the warped view shows outside the frame: zeros, or the frame mirrored (no black margin to code
+    # position against; defeat.losses.known_warp.warp_image).
+    known_warp_fill: Literal["zeros", "reflection"] = "zeros"
     known_warp_max_shift: float = 0.25
     # Night-styled views also darken with the inverse square of DispNet's (detached) depth: headlights light
     # what is near (defeat.data.night_style); self-supervised.

@@ -106,7 +106,7 @@ class DeFeatModel(nn.Module):
         if known:
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,
-                lc.global_min_dist, generator, lc.positive_margin).loss
+                lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill).loss
             out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)
@@ -122,8 +122,9 @@ class DeFeatModel(nn.Module):
         B, _, h, w = images.shape
         M = random_similarity(B, h, w, g, WarpRange(max_shift=self.loss_cfg.known_warp_max_shift))
         style = degraded(NightStyle(prob=self.loss_cfg.known_warp_night_prob), self.loss_cfg.known_warp_degrade)
-        warped_depth = None if depth is None else warp_image(depth.detach(), M).clamp(min=self.loss_cfg.min_depth)
-        return M, night_style(warp_image(images, M), g, style, warped_depth)
+        fill = self.loss_cfg.known_warp_fill
+        warped_depth = None if depth is None else warp_image(depth.detach(), M, fill).clamp(min=self.loss_cfg.min_depth)
+        return M, night_style(warp_image(images, M, fill), g, style, warped_depth)
 
     def cross_domain(self, cross: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Cross-domain contrastive loss of a batch of aligned pairs (one FeatNet call for both runs)."""

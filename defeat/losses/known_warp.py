@@ -67,19 +67,35 @@ def invert_warp(M: torch.Tensor) -> torch.Tensor:
     return torch.cat([A_inv, -(A_inv @ M[:, :, 2:])], dim=-1)
 
 
-def warp_image(images: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
-    """The warped view: (B, C, H, W) -> (B, C, H, W), ``out(q) = images(A^-1 (q - t))``, zeros outside."""
+FILLS = ("zeros", "reflection")
+
+
+def warp_image(images: torch.Tensor, M: torch.Tensor, fill: str = "zeros") -> torch.Tensor:
+    """The warped view: (B, C, H, W) -> (B, C, H, W), ``out(q) = images(A^-1 (q - t))``.
+
+    Outside the frame the view is zeros, or with ``fill="reflection"`` the frame mirrored at its edges: a
+    black margin marks where the frame's content ends, and a descriptor can code position relative to it,
+    which the view's positives then reward.
+    """
+    if fill not in FILLS:
+        raise ValueError(f"unknown known-warp fill {fill!r}; expected one of {FILLS}")
     B, _, H, W = images.shape
     q = pixel_grid(B, H, W, dtype=torch.float64, device=images.device)
     src = apply_warp(invert_warp(M).to(images.device), q)
     grid = pixels_to_grid(src, H, W).to(images.dtype)
-    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode=fill, align_corners=False)
+
+
+def shows_frame(M: torch.Tensor, pix: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(B, ..., 2) pixels of the warped views -> (B, ...) bool: the view shows the frame there (not the fill)."""
+    p = apply_warp(invert_warp(M).to(pix.device), pix.to(torch.float64))
+    return (p[..., 0] >= 0) & (p[..., 0] <= W - 1) & (p[..., 1] >= 0) & (p[..., 1] <= H - 1)
 
 
 def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.Tensor, max_positives: int,
                            n_negatives: int, margin: float, mining: str, local_radius: tuple[float, float],
                            global_min_dist: float, generator: torch.Generator | None,
-                           positive_margin: float = 0.0) -> ContrastiveTerms:
+                           positive_margin: float = 0.0, fill: str = "zeros") -> ContrastiveTerms:
     """Eq. 7-8 between features of frames and of their warped views.
 
     Args:
@@ -87,6 +103,8 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
         f_warp: (B, n, H, W) features of ``warp_image(frames, M)``.
         M: (B, 2, 3) the transforms that made the warped views.
         max_positives: positives drawn per image among the source pixels that land inside the view.
+        fill: how the views were filled outside the frame (:func:`warp_image`); with "reflection" the
+            negatives that fall on the mirrored margin are left out (it may show the match itself, mirrored).
     Returns:
         the positive and negative sums and counts.
     """
@@ -98,5 +116,7 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
     src_pix = src.gather(1, order[..., None].expand(-1, -1, 2))
     tgt_pix = q.gather(1, order[..., None].expand(-1, -1, 2)).to(f_src.dtype)
     neg_pix, neg_valid = mine_negatives(tgt_pix, H, W, n_negatives, mining, generator, local_radius, global_min_dist)
+    if fill != "zeros":
+        neg_valid = neg_valid & shows_frame(M, neg_pix, H, W)
     return pixelwise_contrastive(f_src, f_warp, src_pix, tgt_pix, pos_valid, neg_pix, neg_valid, margin,
                                  positive_margin)

@@ -3,11 +3,12 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 
 from defeat.losses.known_warp import (WarpRange, apply_warp, invert_warp, known_warp_contrastive,
-                                      random_similarity, warp_image)
+                                      random_similarity, shows_frame, warp_image)
 
 
 def _gen(seed=0):
@@ -60,6 +61,40 @@ def test_warped_view_samples_the_source_at_the_inverse_warp():
     assert inside.sum() > 0.5 * H * W
     assert torch.allclose(out[0][:, inside], ref[:, inside], atol=1e-9)
     assert torch.all(out[0][:, ~inside & ((src[..., 0] < -1) | (src[..., 0] > W))] == 0)  # zeros well outside
+
+
+def test_reflection_fill_mirrors_the_frame_outside_and_keeps_the_inside():
+    H, W = 24, 32
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    lin = lambda a, b: torch.stack([0.01 * a + 0.02 * b + 0.1, 0.5 - 0.005 * a])
+    img = lin(u, v)[None]
+    M = random_similarity(1, H, W, _gen(3), WarpRange(max_rot_deg=8, scale=(0.8, 0.9), max_shift=0.2))
+    zeros, mirrored = warp_image(img, M), warp_image(img, M, "reflection")
+    src = apply_warp(invert_warp(M), torch.stack([u, v], -1)[None])[0]
+    inside = shows_frame(M, torch.stack([u, v], -1)[None], H, W)[0]
+    assert torch.allclose(zeros[0][:, inside], mirrored[0][:, inside], atol=1e-9)
+    # outside: the frame reflected about its edges (pixel edges at -0.5 and W - 0.5, as grid_sample does)
+    mirror = lambda x, n: torch.where(x < -0.5, -1 - x, torch.where(x > n - 0.5, 2 * n - 1 - x, x))
+    mu, mv = mirror(src[..., 0], W), mirror(src[..., 1], H)
+    ok = ~inside & (mu >= 0) & (mu <= W - 1) & (mv >= 0) & (mv <= H - 1)
+    assert ok.sum() > 20
+    assert torch.allclose(mirrored[0][:, ok], lin(mu, mv)[:, ok], atol=1e-9)
+    with pytest.raises(ValueError):
+        warp_image(img, M, "wrap")
+
+
+def test_reflection_fill_leaves_out_negatives_on_the_mirrored_margin():
+    g = _gen(8)
+    f = F.normalize(torch.randn(1, 8, 20, 28, generator=g), dim=1)
+    M = _shift(8, 0)   # the view's first 8 columns show no frame
+    a = known_warp_contrastive(f, warp_image(f, M), M, 200, 8, 0.5, "global", (2.0, 8.0), 8.0, _gen(5))
+    b = known_warp_contrastive(f, warp_image(f, M, "reflection"), M, 200, 8, 0.5, "global", (2.0, 8.0), 8.0, _gen(5),
+                               fill="reflection")
+    assert a.n_pos == b.n_pos and b.n_neg < a.n_neg
+    # 8 of 28 columns are margin: about 2/7 of the uniformly drawn global negatives go
+    assert 0.15 < 1 - b.n_neg / a.n_neg < 0.45
+    assert not shows_frame(M, torch.tensor([[[7.0, 3.0]]]), 20, 28).item()
+    assert shows_frame(M, torch.tensor([[[8.0, 3.0]]]), 20, 28).item()
 
 
 def _shift(dx: int, dy: int) -> torch.Tensor:
