@@ -49,6 +49,10 @@ class ModelConfig:
     # gradients' doubled-angle field, which keeps where edges are and how they run but not which side is the
     # brighter: lit windows and headlights flip that between day and night; docs/experiments.md).
     feat_local_input: Literal["contrast", "orientation"] = "contrast"
+    # How the branch joins the context path: 0, their raw sum (then normalised); w > 0, each normalised per
+    # pixel and the branch weighted w, so that neither can outgrow the other (their raw norms drift apart
+    # in training; docs/experiments.md).
+    feat_local_mix: float = 0.0
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
     use_features: bool = True

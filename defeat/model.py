@@ -25,7 +25,8 @@ def net_config(cfg: dict) -> NetConfig:
                      feat_dims=m["feat_dims"], pose_trans_scale=m["pose_trans_scale"],
                      pose_rot_scale=m["pose_rot_scale"], use_features=m["use_features"],
                      pretrained=m["pretrained"], feat_blocks=tuple(m["feat_blocks"]),
-                     feat_local=m["feat_local"], feat_local_input=m["feat_local_input"])
+                     feat_local=m["feat_local"], feat_local_input=m["feat_local_input"],
+                     feat_local_mix=m["feat_local_mix"])
 
 
 def loss_config(cfg: dict) -> LossConfig:

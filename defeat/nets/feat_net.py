@@ -118,18 +118,22 @@ class FeatNet(nn.Module):
         local_branch: add the full-resolution branch (module docstring).
         local_input: what the branch sees, "contrast" (:func:`local_contrast`) or "orientation"
             (:func:`local_orientation`).
+        local_mix: 0: the branch's output is added to the context path's; w > 0: both are unit-normalised
+            per pixel first and the branch's weighted w (their relative scale is then fixed).
     """
 
     def __init__(self, n_dims: int = 32, width: int = 32, blocks: tuple[int, int, int, int] = STAGE_BLOCKS,
-                 local_branch: bool = False, local_input: str = "contrast") -> None:
+                 local_branch: bool = False, local_input: str = "contrast", local_mix: float = 0.0) -> None:
         super().__init__()
         if n_dims < 1 or width < 1 or len(blocks) != 4 or min(blocks) < 1:
             raise ValueError(f"FeatNet: need n_dims >= 1, width >= 1 and four stage block counts >= 1, "
                              f"got n_dims={n_dims}, width={width}, blocks={blocks}")
+        if not local_mix >= 0:
+            raise ValueError(f"FeatNet: local_mix must be >= 0, got {local_mix}")
         if local_input not in LOCAL_INPUTS:
             raise ValueError(f"FeatNet: local_input must be one of {sorted(LOCAL_INPUTS)}, got {local_input!r}")
         self.local_input, local_ch = LOCAL_INPUTS[local_input]
-        self.n_dims, self.width = n_dims, width
+        self.n_dims, self.width, self.local_mix = n_dims, width, float(local_mix)
         w = width
         c2, c4 = scaled_channels(64, w, 32), scaled_channels(128, w, 32)
         self.first_conv = nn.Sequential(OrderedDict([
@@ -177,5 +181,9 @@ class FeatNet(nn.Module):
         out = self.last_conv(fused) + skip
         out = self.feature_conv(_upsample_like(out, x))
         if self.local is not None:
-            out = out + self.local(self.local_input(x))
+            local = self.local(self.local_input(x))
+            if self.local_mix > 0:
+                out = F.normalize(out, p=2, dim=1) + self.local_mix * F.normalize(local, p=2, dim=1)
+            else:
+                out = out + local
         return F.normalize(out, p=2, dim=1)

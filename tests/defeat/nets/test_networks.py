@@ -239,3 +239,27 @@ def test_featnet_local_branch_adds_to_the_plain_net_and_learns() -> None:
     (local(x) - target).pow(2).sum().backward()
     for name, p in local.local.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_featnet_local_mix_fixes_the_two_paths_relative_weight() -> None:
+    """local_mix w > 0: the output is normalise(n(context) + w n(branch)); scaling either path's projection leaves
+    it unchanged, where the plain sum (w = 0) follows the larger path."""
+    from defeat.nets.feat_net import local_contrast
+    torch.manual_seed(1)
+    summed = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True).eval()
+    mixed = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True, local_mix=1.5).eval()
+    mixed.load_state_dict(summed.state_dict())
+    x = _images(2, 32, 48, seed=3)
+    with torch.no_grad():
+        plain_sum, got = summed(x), mixed(x)
+        branch = summed.local(local_contrast(x))
+        summed.local = None
+        context = summed(x)   # the context path alone, normalised
+        want = F.normalize(context + 1.5 * F.normalize(branch, dim=1), dim=1)
+        torch.testing.assert_close(got, want)
+        mixed.local.conv.weight.mul_(10.0)
+        mixed.feature_conv.weight.mul_(0.1)
+        torch.testing.assert_close(mixed(x), want)
+        assert not torch.allclose(plain_sum, got, atol=1e-3)
+    with pytest.raises(ValueError, match="local_mix"):
+        FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True, local_mix=-1.0)
