@@ -42,6 +42,14 @@ loss:
   # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
   known_warp_weight: 2.0
+  # Three brakes on the drift back to a code of position once the local branch has grown (docs/experiments.md,
+  # "Why the descriptors drift back"): the warped view mirrors the frame at its edges instead of a black
+  # margin, which the context path learned to code position against; its blur and noise at 0.4 of the night
+  # style's (whose shot noise is several times the rendered night's; the pull of noisy positives shrinks the
+  # branch); positives already within 0.1 of their match pull no further.
+  known_warp_fill: reflection
+  known_warp_degrade: 0.4
+  positive_margin: 0.1
   compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
 train:
   batch_size: 4
