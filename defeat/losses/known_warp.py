@@ -86,10 +86,14 @@ def warp_image(images: torch.Tensor, M: torch.Tensor, fill: str = "zeros") -> to
     return F.grid_sample(images, grid, mode="bilinear", padding_mode=fill, align_corners=False)
 
 
+def _inside(pix: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(..., 2) pixel coordinates (u, v) -> (...) bool: within the pixel centres of an (H, W) image."""
+    return (pix[..., 0] >= 0) & (pix[..., 0] <= W - 1) & (pix[..., 1] >= 0) & (pix[..., 1] <= H - 1)
+
+
 def shows_frame(M: torch.Tensor, pix: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """(B, ..., 2) pixels of the warped views -> (B, ...) bool: the view shows the frame there (not the fill)."""
-    p = apply_warp(invert_warp(M).to(pix.device), pix.to(torch.float64))
-    return (p[..., 0] >= 0) & (p[..., 0] <= W - 1) & (p[..., 1] >= 0) & (p[..., 1] <= H - 1)
+    return _inside(apply_warp(invert_warp(M).to(pix.device), pix.to(torch.float64)), H, W)
 
 
 def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.Tensor, max_positives: int,
@@ -111,7 +115,7 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
     B, _, H, W = f_src.shape
     src = pixel_grid(B, H, W, dtype=torch.long, device=f_src.device).reshape(B, H * W, 2)
     q = apply_warp(M.to(f_src.device), src.double())
-    inside = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
+    inside = _inside(q, H, W)
     order, pos_valid = sample_positives(inside, max_positives, generator)
     src_pix = src.gather(1, order[..., None].expand(-1, -1, 2))
     tgt_pix = q.gather(1, order[..., None].expand(-1, -1, 2)).to(f_src.dtype)
