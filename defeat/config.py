@@ -114,6 +114,10 @@ class OptimConfig:
     keep_checkpoints: int = 3
     amp: bool = False                   # CUDA only: bfloat16/float16 autocast
     grad_clip: float = 0.0              # 0: off
+    # Steps over which the learning rate ramps up from zero when a resumed run's Adam moments start afresh
+    # (a state packed with --moments none): bias-corrected, Adam's first steps move every weight by about
+    # the full learning rate, whatever its gradient's noise (0: no ramp; a fresh run never ramps).
+    restart_warmup: int = 0
     max_bad_steps: int = 20             # consecutive non-finite losses before the run stops
     init_from: Optional[str] = None     # checkpoint whose network weights start the run (fine-tuning)
     # full: the paper's losses (+ cross_domain if weighted) | cross_domain: FeatNet alone on the

@@ -118,12 +118,14 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=step_size, gamma=t["lr_decay"])
         self.step = 0
         self.bad_steps = 0
+        self.moments_since = 0   # the step Adam's moments started from zero (0: a fresh run)
         self.warmup_pool = warmup_pool(cfg, data)
 
     # -- checkpoints -------------------------------------------------------------------
     def checkpoint(self) -> dict:
         return make_checkpoint(self.cfg, self.step, self.module.state_dict(), self.opt.state_dict(),
-                               self.sched.state_dict(), {"bad_steps": self.bad_steps})
+                               self.sched.state_dict(), {"bad_steps": self.bad_steps,
+                                                         "moments_since": self.moments_since})
 
     def save(self) -> None:
         if self.rank != 0:
@@ -152,6 +154,16 @@ class Trainer:
         self.sched.load_state_dict(ck["scheduler"])
         self.step = ck["step"]
         self.bad_steps = int(ck["extra"].get("bad_steps", 0))
+        # a state packed without Adam's moments restarts them here
+        self.moments_since = self.step if not self.opt.state else int(ck["extra"].get("moments_since", 0))
+
+    def restart_scale(self) -> float:
+        """Factor on the learning rate of this step: the ``train.restart_warmup`` ramp after Adam's moments
+        restarted (1 on a fresh run and once the ramp is over)."""
+        w = self.cfg["train"]["restart_warmup"]
+        if not w or not self.moments_since:
+            return 1.0
+        return min(1.0, (self.step - self.moments_since + 1) / w)
 
     # -- one step ----------------------------------------------------------------------
     def batch_ids(self, step: int) -> list[int]:
@@ -205,10 +217,16 @@ class Trainer:
         clip = self.cfg["train"]["grad_clip"]
         if clip > 0:
             torch.nn.utils.clip_grad_norm_(self.trainable, clip)
+        scale = self.restart_scale()
+        scheduled = [g["lr"] for g in self.opt.param_groups]
+        for g in self.opt.param_groups:
+            g["lr"] *= scale
         self.opt.step()
+        for g, lr in zip(self.opt.param_groups, scheduled):  # exactly as scheduled: StepLR builds on it
+            g["lr"] = lr
         self.sched.step()
         self.bad_steps = 0
-        logged = {"loss": loss.item()}
+        logged = {"loss": loss.item()} | ({"lr_scale": scale} if scale < 1 else {})
         logged.update({k: float(out[k].detach()) for k in TERMS if k in out})
         if "automask_frac" in out:
             logged["automask_frac"] = float(out["automask_frac"])
@@ -328,6 +346,7 @@ _RANGES = (
     ("train.keep_checkpoints", lambda v: v >= 0, "an integer >= 0 (0: keep all)"),
     ("train.grad_clip", lambda v: v >= 0, "a finite number >= 0 (0: off)"),
     ("train.max_bad_steps", lambda v: v >= 1, "an integer >= 1"),
+    ("train.restart_warmup", lambda v: v >= 0, "an integer >= 0 (0: no ramp)"),
     ("data.frame_gap", lambda v: v >= 1, "an integer >= 1"),
     ("data.stride", lambda v: v >= 1, "an integer >= 1"),
     ("data.max_frames", lambda v: v is None or v >= 1, "null (all) or an integer >= 1"),

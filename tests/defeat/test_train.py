@@ -362,3 +362,37 @@ def test_grow_widens_the_descriptor_keeping_its_trained_rows(straight_run, tmp_p
             net(x)
     assert torch.allclose(raw["new"][:, :8], raw["old"], atol=1e-6)
     assert main(_args(branch, data_root, 6, "model.feat_local=true", "model.feat_dims=12") + ["--resume"]) == 0
+
+
+def test_restarted_moments_ramp_the_learning_rate_and_resume_exactly(tmp_path, data_root):
+    """A state packed without Adam's moments resumes with the learning rate ramped over train.restart_warmup
+    steps from where the moments restarted; a run killed inside the ramp resumes on it exactly."""
+    from defeat.train_state import main as state_main
+
+    mid = tmp_path / "mid"
+    assert main(_args(mid, data_root, 2)) == 0
+    packed = tmp_path / "state.pt"
+    assert state_main(["pack", "--run", str(mid), "--out", str(packed), "--moments", "none"]) == 0
+    runs = {}
+    for name in ("straight", "killed"):
+        runs[name] = tmp_path / name
+        assert state_main(["unpack", "--state", str(packed), "--run", str(runs[name])]) == 0
+    ramp = "train.restart_warmup=4"
+    assert main(_args(runs["straight"], data_root, 6, ramp) + ["--resume"]) == 0
+    rows = [json.loads(l) for l in (runs["straight"] / "metrics.jsonl").read_text().splitlines()]
+    assert [r.get("lr_scale", 1.0) for r in rows] == [1.0, 1.0, 0.25, 0.5, 0.75, 1.0]
+    assert all(r["lr"] == rows[0]["lr"] for r in rows)   # the schedule itself is untouched
+    ck = runs["killed"] / "checkpoints"
+    assert main(_args(runs["killed"], data_root, 4, ramp) + ["--resume"]) == 0
+    assert _state(ck / "last.pt")["extra"]["moments_since"] == 2
+    assert main(_args(runs["killed"], data_root, 6, ramp) + ["--resume"]) == 0
+    a, b = _state(runs["straight"] / "checkpoints" / "last.pt"), _state(ck / "last.pt")
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    # without the ramp the same resume takes full steps: the weights differ
+    plain = tmp_path / "plain"
+    assert state_main(["unpack", "--state", str(packed), "--run", str(plain)]) == 0
+    assert main(_args(plain, data_root, 4) + ["--resume"]) == 0
+    c = _state(plain / "checkpoints" / "last.pt")
+    s3 = _state(runs["straight"] / "checkpoints" / "step_0000004.pt")
+    assert any(not torch.equal(c["model"][k], s3["model"][k]) for k in c["model"] if c["model"][k].is_floating_point())
