@@ -36,9 +36,11 @@ loss:
   # L_F steers depth and pose; the descriptors are left to the contrastive terms (through L_F they drift
   # towards smooth, positional codes; docs/experiments.md, "first ablation reading"). Not the official code's.
   feat_warp_trains_features: false
-  # ... and it steers the pose only: while the descriptors are still partly positional, its depth gradient pulls
-  # DispNet away from what the photometric loss finds (docs/experiments.md, "L_F into PoseNet only").
-  feat_warp_trains_depth: false
+  # ... and depth and pose, as in the paper. While the descriptors were still partly positional (to step ~4400)
+  # its depth gradient pulled DispNet away from what the photometric loss finds, and the run trained L_F into
+  # PoseNet only from step 3667 to 6400; with descriptors that find the true match, it helps the night depth
+  # (docs/experiments.md, "L_F into depth again").
+  feat_warp_trains_depth: true
   # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
   known_warp_weight: 2.0
