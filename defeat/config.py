@@ -98,6 +98,9 @@ class LossConfig:
     # Night-styled views also darken with the inverse square of DispNet's (detached) depth: headlights light
     # what is near (defeat.data.night_style); self-supervised.
     known_warp_depth_falloff: bool = False
+    # Chance that a 16-px cell of a night-styled view swaps bright and dark (defeat.data.night_style): light
+    # that comes from the scene by night inverts local contrast, which no global tone curve does; self-supervised.
+    known_warp_polarity: float = 0.0
     compile: bool = False               # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
 
 
@@ -173,6 +176,8 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"config key 'data.warmup_sequences' names {stray}, which are not in data.sequences")
     if d["warmup_steps"] < 0 or (d["warmup_steps"] > 0 and not d["warmup_sequences"]):
         raise ConfigError("config key 'data.warmup_steps' must be >= 0, and > 0 needs data.warmup_sequences")
+    if not 0.0 <= out["loss"]["known_warp_polarity"] <= 1.0:
+        raise ConfigError(f"config key 'loss.known_warp_polarity' is a chance in [0, 1], got {out['loss']['known_warp_polarity']}")
     xd = out["cross_domain"]
     if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")

@@ -11,6 +11,12 @@ Order of operations follows the image formation: scene radiance is scaled by the
 shot noise (variance proportional to the signal) and read noise, and the camera applies its tone
 curve (gamma) last.
 
+Optionally (``polarity`` > 0) some regions of the scene also swap bright and dark before the lighting:
+at night the light comes from the scene itself (lit windows, lamps, headlights on a wall), so where a
+window is darker than its wall by day it is brighter by night. A global tone curve is monotonic and
+never does this; a descriptor of grey-value patterns that has only seen monotonic changes does not
+carry across it.
+
 Given the frame's depth (in training, the network's own prediction: self-supervised), the headlight light
 also falls with the inverse square of the distance, as it does at night: near surfaces stay lit, the far
 street and the sky go dark, which an image-space lobe alone cannot do.
@@ -43,6 +49,10 @@ class NightStyle:
     # depth (monocular depth has no metric scale), on top of an ambient floor.
     reach: tuple[float, float] = (0.3, 1.5)
     ambient: tuple[float, float] = (0.02, 0.3)
+    # Chance that a cell of a coarse grid (about ``polarity_cell`` px square) of a darkened sample has its
+    # brightness inverted (x -> 1 - x); the field is smooth between cells. 0: off, and no draw is made.
+    polarity: float = 0.0
+    polarity_cell: int = 16
 
 
 def degraded(cfg: NightStyle, s: float) -> NightStyle:
@@ -93,6 +103,22 @@ def _glare(B: int, H: int, W: int, g: torch.Generator, n_max: int, amp: tuple[fl
     return (blobs * on).sum(dim=1, keepdim=True)
 
 
+def polarity_field(B: int, H: int, W: int, g: torch.Generator, p: float, cell: int) -> torch.Tensor:
+    """(B, 1, H, W) field in [-1, 1]: -1 on the cells (about ``cell`` px square) drawn with chance ``p``, +1
+    on the others, bilinear in between (so no edge appears where the sign changes)."""
+    if not 0.0 <= p <= 1.0 or cell < 1:
+        raise ValueError(f"polarity chance must be in [0, 1] and its cell >= 1 px, got {p} and {cell}")
+    gh, gw = max(1, round(H / cell)), max(1, round(W / cell))
+    signs = 1.0 - 2.0 * (torch.rand((B, 1, gh, gw), generator=g) < p).float()
+    return F.interpolate(signs, size=(H, W), mode="bilinear", align_corners=False)
+
+
+def invert_where(x: torch.Tensor, field: torch.Tensor) -> torch.Tensor:
+    """``x`` (B, C, H, W) in [0, 1] under the field (B, 1, H, W) in [-1, 1]: ``x`` where it is 1, ``1 - x``
+    where it is -1, ``field * (x - 1/2) + 1/2`` in between."""
+    return field * (x - 0.5) + 0.5
+
+
 def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torch.Tensor:
     """Per-sample separable Gaussian blur of (B, C, H, W) with sigma (B,) px (0: unchanged).
 
@@ -126,6 +152,9 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     B, _, H, W = images.shape
     dev = images.device
     dark = (torch.rand((B, 1, 1, 1), generator=g) < cfg.prob).float()
+    if cfg.polarity > 0:
+        flip = polarity_field(B, H, W, g, cfg.polarity, cfg.polarity_cell)
+        images = invert_where(images, (dark * flip + (1 - dark)).to(dev))
     lo, hi = torch.log(torch.tensor(cfg.gain[0])), torch.log(torch.tensor(cfg.gain[1]))
     gain = torch.exp(_u(g, (B, 1, 1, 1), float(lo), float(hi)))
     tint = _u(g, (B, 3, 1, 1), 1 - cfg.tint, 1 + cfg.tint)

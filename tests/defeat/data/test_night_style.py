@@ -6,7 +6,7 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from defeat.data.night_style import NightStyle, degraded, gaussian_blur, night_style
+from defeat.data.night_style import NightStyle, degraded, gaussian_blur, invert_where, night_style, polarity_field
 
 
 def _img(seed=0, B=3, H=24, W=40):
@@ -96,3 +96,38 @@ def test_degraded_scales_blur_and_noise_and_nothing_else():
     assert (lo - sharp).abs().mean() < (noisy - sharp).abs().mean()
     with pytest.raises(ValueError):
         degraded(base, -1.0)
+
+
+def test_polarity_field_flips_about_the_asked_share_of_cells_smoothly():
+    f = polarity_field(64, 48, 160, torch.Generator().manual_seed(0), 0.3, 16)
+    assert f.shape == (64, 1, 48, 160) and f.min() >= -1 and f.max() <= 1
+    centres = f[:, 0, 8::16, 8::16]                 # half a pixel off the centres of the 3 x 10 grid's cells
+    assert (centres.abs() > 1 - 4 / 32).all()
+    assert abs((centres < 0).float().mean().item() - 0.3) < 0.03
+    # bilinear between cells: neighbouring pixels differ by at most the slope across one cell
+    assert (f[..., 1:] - f[..., :-1]).abs().max() <= 2 / 16 + 1e-6
+    assert torch.equal(polarity_field(2, 8, 8, torch.Generator().manual_seed(1), 0.0, 4), torch.ones(2, 1, 8, 8))
+    with pytest.raises(ValueError):
+        polarity_field(1, 8, 8, torch.Generator(), 1.5, 4)
+
+
+def test_invert_where_is_identity_inversion_and_their_blend():
+    x = _img(7, B=2, H=4, W=6).double()
+    assert torch.equal(invert_where(x, torch.ones(2, 1, 4, 6, dtype=torch.float64)), x)
+    assert torch.allclose(invert_where(x, -torch.ones(2, 1, 4, 6, dtype=torch.float64)), 1 - x)
+    half = torch.full((2, 1, 4, 6), 0.5, dtype=torch.float64)
+    assert torch.allclose(invert_where(x, half), 0.75 * x + 0.25 * (1 - x))
+
+
+def test_polarity_swaps_bright_and_dark_in_darkened_samples_only():
+    x = torch.zeros(8, 3, 32, 32)
+    x[..., ::2] = 0.8                               # stripes: bright columns on a dark ground
+    quiet = dict(glare_max=0, shot_noise=(0.0, 0.0), read_noise=(0.0, 0.0), gamma=(1.0, 1.0), blur_sigma=(0.0, 0.0),
+                 falloff_floor=(1.0, 1.0), tint=0.0, gain=(0.5, 0.5))
+    flipped = night_style(x, torch.Generator().manual_seed(2), NightStyle(prob=1.0, polarity=1.0, **quiet))
+    assert (flipped[..., 1::2] > flipped[..., ::2]).all()   # the dark columns are now the bright ones
+    day = night_style(x, torch.Generator().manual_seed(2), NightStyle(prob=0.0, polarity=1.0, **quiet))
+    assert (day[..., ::2] > day[..., 1::2]).all()
+    # off (the default) makes no draw: the output is the one pinned before the option existed
+    a = night_style(_img(), torch.Generator().manual_seed(6))
+    assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3
