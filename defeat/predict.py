@@ -49,6 +49,11 @@ def _finite(name: str, t: torch.Tensor, source: str) -> torch.Tensor:
     return t
 
 
+def _dense(t: torch.Tensor) -> torch.Tensor:
+    """A network output on the CPU in the default (NCHW-contiguous) layout its callers index and export."""
+    return t.cpu().contiguous()
+
+
 class DeFeatPredictor:
     """Load the networks once; answer batched queries at the network resolution.
 
@@ -58,7 +63,9 @@ class DeFeatPredictor:
 
     def __init__(self, cfg: dict, model: DeFeatModel, device: torch.device, source: str = "") -> None:
         self.cfg = cfg
-        self.model = model.to(device).eval()
+        # Channels-last (NHWC) weights and inputs: oneDNN's convolutions need no layout reorder between
+        # layers, about 1.4x faster inference on the CPU (docs/experiments.md); the outputs are the same.
+        self.model = model.to(device, memory_format=torch.channels_last).eval()
         self.device = device
         self.source = source
         self._run_size: tuple[int, int] | None = None
@@ -118,7 +125,7 @@ class DeFeatPredictor:
         x = images.to(self.device, torch.float32)
         if tuple(x.shape[-2:]) != tuple(size):
             x = F.interpolate(x, size=tuple(size), mode="area")
-        return x
+        return x.contiguous(memory_format=torch.channels_last)
 
     @torch.inference_mode()
     def depth_and_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -128,7 +135,7 @@ class DeFeatPredictor:
         _, depth = disp_to_depth(self.model.nets["disp"](x)[0], m["min_depth"], m["max_depth"])
         feats = self.model.nets["feat"](x) if self.has_features else None
         _finite("depth", depth, self.source)
-        return depth.cpu(), None if feats is None else _finite("descriptors", feats, self.source).cpu()
+        return _dense(depth), None if feats is None else _dense(_finite("descriptors", feats, self.source))
 
     @torch.inference_mode()
     def features(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:
@@ -136,7 +143,7 @@ class DeFeatPredictor:
         if not self.has_features:
             raise ValueError(f"checkpoint {self.source!r} has no FeatNet (model.use_features: false)")
         feats = self.model.nets["feat"](self._prepare(images, tuple(size or self.input_size)))
-        return _finite("descriptors", feats, self.source).cpu()
+        return _dense(_finite("descriptors", feats, self.source))
 
     @torch.inference_mode()
     def relative_pose(self, src: torch.Tensor, dst: torch.Tensor) -> np.ndarray:

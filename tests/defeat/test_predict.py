@@ -51,6 +51,21 @@ def test_predictor_matches_model_directly(checkpoint):
     assert torch.allclose(depth, 1 / (a * disp + b), rtol=1e-5)
 
 
+def test_channels_last_inference_equals_the_float64_nchw_networks(checkpoint):
+    pred = DeFeatPredictor.from_checkpoint(checkpoint, device="cpu")
+    ref = DeFeatModel(CFG).double().eval()          # the same weights, default layout, float64
+    ref.load_state_dict(load_checkpoint(checkpoint, map_location="cpu")["model"])
+    x = torch.rand(2, 3, 64, 192)
+    depth, feats = pred.depth_and_features(x)
+    assert depth.is_contiguous() and feats.is_contiguous()
+    with torch.no_grad():
+        disp = ref.nets["disp"](x.double())[0]
+        want = ref.nets["feat"](x.double())
+    a, b = 1 / 0.1 - 1 / 100, 1 / 100
+    assert torch.allclose(depth.double(), 1 / (a * disp + b), rtol=1e-4)
+    assert torch.allclose(feats.double(), want, atol=1e-4)
+
+
 def test_input_size_override(checkpoint):
     """Depth and descriptors at a chosen size equal the networks run on that input; PoseNet keeps
     the trained size, so its prior does not change."""
