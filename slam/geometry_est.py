@@ -50,6 +50,27 @@ def sample_map(values: np.ndarray, pts: np.ndarray) -> np.ndarray:
 # 5000 did not (docs/experiments.md).
 RANSAC_MAX_TRIALS = TrackerConfig().ransac_max_trials
 ESSENTIAL_CONFIDENCE = 0.9999   # pycolmap's default, so the two solvers aim at the same certainty
+PNP_CONFIDENCE = 0.99999        # pycolmap's default for the absolute pose
+TRIALS_MULTIPLIER = 3.0         # pycolmap's dyn_num_trials_multiplier: the margin it adds to its own stopping rule
+
+
+def ransac_trials(inlier_ratio: float, sample_size: int, confidence: float,
+                  multiplier: float = TRIALS_MULTIPLIER) -> int:
+    """Samples RANSAC needs to draw one all-inlier sample with ``confidence`` when a share ``inlier_ratio``
+    of the data are inliers, times ``multiplier``: ``multiplier * log(1 - confidence) / log(1 - ratio^s)``.
+
+    Why: a caller that has no use for a model below some inlier ratio (a place check rejects it, a
+    competing model already explains more) can stop RANSAC there; on the night's low-ratio matches the
+    solvers otherwise run to their cap (docs/experiments.md). Returns at least 1.
+    """
+    if not 0.0 < confidence < 1.0 or sample_size < 1:
+        raise ValueError(f"need 0 < confidence < 1 and sample_size >= 1, got {confidence} and {sample_size}")
+    p = min(max(float(inlier_ratio), 0.0), 1.0) ** sample_size
+    if p >= 1.0:
+        return 1
+    if p <= 0.0:
+        return np.iinfo(np.int64).max
+    return max(1, int(np.ceil(multiplier * np.log1p(-confidence) / np.log1p(-p))))
 
 
 def keypoint_depth(depth_ref: np.ndarray, kp: np.ndarray) -> np.ndarray:
@@ -112,7 +133,8 @@ def reprojection_errors(T_cur_ref: np.ndarray, kp_ref: np.ndarray, depth: np.nda
 
 def pose_pnp(kp_ref: np.ndarray, depth_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray,
              max_error_px: float = 2.0, hw: Optional[tuple[int, int]] = None, min_inliers: int = 12,
-             seed: int = 0, max_depth: float = 100.0) -> Optional[tuple[np.ndarray, np.ndarray]]:
+             seed: int = 0, max_depth: float = 100.0, min_inlier_ratio: float = 0.0
+             ) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Current pose relative to the reference from 2D-3D matches (LO-RANSAC P3P + refinement).
 
     Args:
@@ -125,6 +147,8 @@ def pose_pnp(kp_ref: np.ndarray, depth_ref: np.ndarray, kp_cur: np.ndarray, K: n
         min_inliers: fewer inliers than this -> None.
         seed: RANSAC random seed.
         max_depth: points deeper than this (e.g. sky at the depth cap) are not used.
+        min_inlier_ratio: the caller has no use for a pose with fewer inliers than this share of the N
+            matches: RANSAC stops once it would have found such a pose (:func:`ransac_trials`).
 
     Returns:
         (T_cur_ref (4, 4) float64, inlier mask (N,) bool) or None.
@@ -144,6 +168,9 @@ def pose_pnp(kp_ref: np.ndarray, depth_ref: np.ndarray, kp_cur: np.ndarray, K: n
     opts.ransac.max_error = float(max_error_px)
     opts.ransac.random_seed = int(seed)
     opts.ransac.min_num_trials = 100
+    need = max(min_inlier_ratio * n, min_inliers) / int(valid.sum())
+    opts.ransac.max_num_trials = int(min(opts.ransac.max_num_trials, ransac_trials(need, 3, PNP_CONFIDENCE)))
+    opts.ransac.min_num_trials = min(opts.ransac.min_num_trials, opts.ransac.max_num_trials)
     res = pycolmap.estimate_and_refine_absolute_pose(kp_cur[valid], X, colmap_camera(K, hw), opts)
     if res is None or int(res["num_inliers"]) < min_inliers:
         return None
@@ -210,8 +237,8 @@ def _essential_colmap(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, max
     opts = pycolmap.RANSACOptions()
     opts.max_error = float(max_error_px)
     opts.random_seed = int(seed)
-    opts.min_num_trials = 100
     opts.max_num_trials = int(max_trials)
+    opts.min_num_trials = min(100, opts.max_num_trials)
     res = pycolmap.estimate_essential_matrix(kp_ref, kp_cur, cam, cam, opts)
     if res is None:
         return None
@@ -255,7 +282,8 @@ def in_front(T_cur_ref: np.ndarray, kp_ref: np.ndarray, kp_cur: np.ndarray, K: n
 def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_ref: Optional[np.ndarray] = None,
                    max_error_px: float = 1.0, hw: Optional[tuple[int, int]] = None, min_inliers: int = 12,
                    seed: int = 0, min_parallax_deg: float = 0.3, max_trials: int = RANSAC_MAX_TRIALS,
-                   solver: EssentialSolver = "colmap") -> Optional[tuple[np.ndarray, np.ndarray]]:
+                   solver: EssentialSolver = "colmap", min_inlier_ratio: float = 0.0
+                   ) -> Optional[tuple[np.ndarray, np.ndarray]]:
     """Relative pose from the essential matrix; translation scaled by the reference depth.
 
     The essential matrix fixes translation only up to scale. The inliers are triangulated with
@@ -271,6 +299,8 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
         min_parallax_deg: points triangulated with less parallax do not vote on the scale.
         max_trials: RANSAC gives up after this many samples (see ``RANSAC_MAX_TRIALS``).
         solver: "colmap" (pycolmap's LO-RANSAC) or "magsac" (OpenCV's MAGSAC++, :func:`_essential_magsac`).
+        min_inlier_ratio: the caller has no use for a model with fewer inliers than this share of the
+            matches: RANSAC stops once it would have found such a model (:func:`ransac_trials`).
 
     Returns:
         (T_cur_ref (4, 4), inlier mask (N,)) or None (too few inliers, or no usable scale).
@@ -281,6 +311,8 @@ def pose_essential(kp_ref: np.ndarray, kp_cur: np.ndarray, K: np.ndarray, depth_
     kp_cur = np.asarray(kp_cur, np.float64).reshape(-1, 2)
     if kp_ref.shape[0] < max(8, min_inliers):
         return None
+    need = max(min_inlier_ratio, min_inliers / kp_ref.shape[0])
+    max_trials = int(min(max_trials, ransac_trials(need, 5, ESSENTIAL_CONFIDENCE)))
     if solver == "magsac":
         res = _essential_magsac(kp_ref, kp_cur, K, max_error_px, seed, max_trials)
     else:

@@ -296,7 +296,7 @@ def verify_candidate(query: Keyframe, cand: Keyframe, matcher: Optional[Callable
     kp_q = (np.c_[kp_q, np.ones(len(kp_q))] @ (K_c @ np.linalg.inv(np.asarray(query.K, np.float64))).T)[:, :2]
     hw = cf.depth.shape if cf.depth is not None else cand.image.shape[:2]
     res = pose_pnp(kp_c, depth, kp_q, K_c, max_error_px=max_error_px, hw=tuple(hw),
-                   min_inliers=min_inliers, seed=seed)
+                   min_inliers=min_inliers, seed=seed, min_inlier_ratio=min_inlier_ratio)
     if res is None:
         return None
     T_query_cand, inliers = res

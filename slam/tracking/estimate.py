@@ -38,11 +38,12 @@ class PoseEstimator:
         self.seed = int(seed)
 
     def estimate(self, ref: Keyframe, feats: FrameFeatures, T_prior: Optional[np.ndarray],
-                 fallback: bool = True, gate: bool = True) -> Optional[PoseEstimate]:
+                 fallback: bool = True, gate: bool = True, pnp_only: bool = False) -> Optional[PoseEstimate]:
         """Match ``feats`` to ``ref`` and estimate ``T_cur_ref``; None when geometry fails.
 
         With a prior, matching is guided first; ``fallback`` retries unguided when that gave few inliers.
-        ``gate``: reject poses that turn far from the prior (:meth:`plausible`).
+        ``gate``: reject poses that turn far from the prior (:meth:`plausible`). ``pnp_only``: the caller
+        uses only a PnP pose, so where PnP finds none no essential matrix is estimated (None instead).
         """
         c = self.cfg
         if len(feats) < c.min_keypoints or len(ref.feats) < c.min_keypoints:
@@ -57,7 +58,7 @@ class PoseEstimator:
                 prior_pix = project(transform(T_prior, backproject(ref.feats.keypoints, zz, self.K)), self.K)
             m = match(ref.feats.descriptors, feats.descriptors, ref.feats.kind, c.ratio, c.mutual,
                       prior_pix=prior_pix, radius=c.radius if guided else None, kp_b=feats.keypoints)
-            est = self.geometry(ref, feats, m, kd, T_prior, gate)
+            est = self.geometry(ref, feats, m, kd, T_prior, gate, pnp_only)
             if est is not None and (best is None or est.n_inliers > best.n_inliers):
                 best = est
             if best is not None and best.n_inliers >= 2 * c.min_inliers:
@@ -65,8 +66,10 @@ class PoseEstimator:
         return best
 
     def geometry(self, ref: Keyframe, feats: FrameFeatures, m: np.ndarray, kd: np.ndarray,
-                 T_prior: Optional[np.ndarray] = None, gate: bool = True) -> Optional[PoseEstimate]:
-        """The pose of the matches ``m`` (M, 2), the keyframe's depths ``kd`` (its keypoints' (N,))."""
+                 T_prior: Optional[np.ndarray] = None, gate: bool = True, pnp_only: bool = False
+                 ) -> Optional[PoseEstimate]:
+        """The pose of the matches ``m`` (M, 2), the keyframe's depths ``kd`` (its keypoints' (N,));
+        ``pnp_only``: None where PnP finds no pose (:meth:`estimate`)."""
         c = self.cfg
         if len(m) < c.min_inliers:
             return None
@@ -78,11 +81,16 @@ class PoseEstimator:
         pnp = self.plausible(pose_pnp(kp_r, z, kp_c, self.K, c.pnp_max_error, self.hw, c.min_inliers, self.seed,
                                       c.max_depth), T_gate, "pnp")
         n_p = int(pnp[1].sum()) if pnp is not None else 0
+        if pnp is None and pnp_only:
+            return None
         # the essential matrix wins only with prefer_essential_ratio times PnP's inliers among the
         # matches with depth; when there are not that many such matches it cannot win: skip it
         ess = None
         if pnp is None or c.prefer_essential_ratio * n_p < int(np.isfinite(z).sum()):
-            ess = self.plausible(self.essential(kp_r, kp_c, z, c.min_inliers), T_gate, "essential")
+            # beside a PnP pose the essential matrix matters only if it wins, i.e. with more than
+            # prefer_essential_ratio * n_p inliers: its RANSAC may stop once it would have found such a model
+            need = c.prefer_essential_ratio * n_p / len(m)
+            ess = self.plausible(self.essential(kp_r, kp_c, z, c.min_inliers, need), T_gate, "essential")
         # compare on the matches PnP could use (those with depth): the essential matrix also
         # explains depth-less matches, which says nothing about which pose is better
         n_e = int((ess[1] & np.isfinite(z)).sum()) if ess is not None else 0
@@ -112,12 +120,13 @@ class PoseEstimator:
                             depth=float(np.median(zi)) if len(zi) else 1.0,
                             parallax=median_parallax(kp_r[inl], kp_c[inl]))
 
-    def essential(self, kp_r: np.ndarray, kp_c: np.ndarray, depth_ref: Optional[np.ndarray], min_inliers: int
-                  ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    def essential(self, kp_r: np.ndarray, kp_c: np.ndarray, depth_ref: Optional[np.ndarray], min_inliers: int,
+                  min_inlier_ratio: float = 0.0) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """``pose_essential`` with this camera, threshold, seed and RANSAC budget."""
         c = self.cfg
         return pose_essential(kp_r, kp_c, self.K, depth_ref, c.essential_max_error, self.hw, min_inliers, self.seed,
-                              max_trials=c.ransac_max_trials, solver=c.essential_solver)
+                              max_trials=c.ransac_max_trials, solver=c.essential_solver,
+                              min_inlier_ratio=min_inlier_ratio)
 
     def plausible(self, est: Optional[tuple], T_prior: Optional[np.ndarray], what: str) -> Optional[tuple]:
         """``est`` = (T_cur_ref, inliers, ...) unless its rotation is ``max_rotation_change_deg`` from the prior's.

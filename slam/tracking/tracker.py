@@ -156,8 +156,9 @@ class Tracker:
             if not self._has_depth(old):
                 continue
             T_prior = inv_pose(kf.T_world_cam) @ old.T_world_cam
-            # both poses are known: one guided attempt, no unguided retry (it would only add cost)
-            est = self.estimator.estimate(old, kf.feats, T_prior, fallback=False)
+            # both poses are known: one guided attempt, no unguided retry (it would only add cost); only a
+            # PnP pose is kept, so without one no essential matrix is tried
+            est = self.estimator.estimate(old, kf.feats, T_prior, fallback=False, pnp_only=True)
             if est is not None and est.method == "pnp":
                 self.store.join(old, kf, est.matches[est.inliers])
                 out.append((old, est))

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam.geometry_est import (backproject, pose_essential, pose_pnp, project, sample_map, transform,
-                               triangulate)
+from slam.geometry_est import (backproject, pose_essential, pose_pnp, project, ransac_trials, sample_map,
+                               transform, triangulate)
 
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
 HW = (240, 320)
@@ -137,3 +137,29 @@ def test_magsac_inliers_mean_what_colmaps_do():
         T_est, inl = pose_essential(kp_ref, kp_cur, K, depth_ref=None, max_error_px=1.0, hw=HW, solver=solver)
         want = (sampson_distance(T_est, kp_ref, kp_cur, K) < 1.0) & in_front(T_est, kp_ref, kp_cur, K)
         assert np.array_equal(inl, want), solver
+
+
+@pytest.mark.parametrize("ratio,s,conf", [(0.3, 3, 0.99999), (0.45, 5, 0.9999), (0.9, 5, 0.99), (0.2, 1, 0.5)])
+def test_ransac_trials_is_the_least_count_reaching_the_confidence(ratio, s, conf):
+    # brute force: the smallest N with P(at least one all-inlier sample in N draws) >= conf
+    p, n, miss = ratio ** s, 0, 1.0
+    while 1.0 - miss < conf - 1e-12:
+        n, miss = n + 1, miss * (1.0 - p)
+    assert ransac_trials(ratio, s, conf, multiplier=1.0) in (n, n + 1)   # the closed form's ceil, float rounding
+    assert ransac_trials(ratio, s, conf) == int(np.ceil(3.0 * np.log(1 - conf) / np.log(1 - p)))
+    assert ransac_trials(1.0, s, conf) == 1 and ransac_trials(0.0, s, conf) > 10 ** 12
+    with pytest.raises(ValueError):
+        ransac_trials(ratio, s, 1.0)
+
+
+@pytest.mark.parametrize("solver", ["colmap", "magsac"])
+def test_a_needed_inlier_ratio_the_data_meet_changes_no_model(solver):
+    # 70 % inliers: a caller needing 50 % gets the pose it gets without the bound (RANSAC's own stopping rule,
+    # on the best model so far, ends it before the bound's sample count)
+    T, kp_ref, z, kp_cur, bad = _scene(seed=3, outliers=0.3)
+    for est in (lambda **k: pose_essential(kp_ref, kp_cur, K, depth_ref=z, hw=HW, solver=solver, **k),
+                lambda **k: pose_pnp(kp_ref, z, kp_cur, K, hw=HW, **k) if solver == "colmap" else None):
+        free, bounded = est(), est(min_inlier_ratio=0.5)
+        if free is None:
+            continue
+        assert np.allclose(free[0], bounded[0]) and np.array_equal(free[1], bounded[1])

@@ -268,3 +268,23 @@ def test_new_keyframe_depth_keeps_well_conditioned_triangulations():
     known[np.flatnonzero(~np.isfinite(z))[:40]] = True  # 40 weak points have a depth from the reference already
     z3 = conditioned_depth(K, cfg, T_true, kp_r, kp_c, known)
     assert int(np.isfinite(z3).sum()) == n_strong and not np.isfinite(z3[known]).any()
+
+
+def test_pnp_only_gives_no_essential_fallback_and_the_same_pnp_pose():
+    """Covisibility edges keep only PnP poses: without keypoint depth (no PnP) they get None, not the
+    essential matrix a tracked frame gets; with depth, the same pose as without the flag."""
+    from slam.types import FrameFeatures, Keyframe
+
+    K, kp_r, kp_c, z_r, T_true = _two_view(seed=3)
+    n = len(kp_r)
+    cur = FrameFeatures(kp_c, np.zeros((n, 4), np.float32))
+    m = np.c_[np.arange(n), np.arange(n)]
+    pe = PoseEstimator(K, (192, 640), TrackerConfig())
+    no_depth = np.full(n, np.nan)
+    ref = Keyframe(0, 0, "s", np.eye(4), FrameFeatures(kp_r, np.zeros((n, 4), np.float32)),
+                   np.zeros((192, 640, 3), np.uint8), K)
+    assert pe.geometry(ref, cur, m, no_depth, T_true).method == "essential"
+    assert pe.geometry(ref, cur, m, no_depth, T_true, pnp_only=True) is None
+    with_depth = z_r.astype(np.float64)
+    a, b = pe.geometry(ref, cur, m, with_depth, T_true), pe.geometry(ref, cur, m, with_depth, T_true, pnp_only=True)
+    assert a.method == b.method == "pnp" and np.allclose(a.T, b.T)
