@@ -17,6 +17,7 @@ PoseNet predictions ``T_{t+1}_t`` of consecutive frames (PoseNet alone, no SLAM)
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import statistics
@@ -73,11 +74,11 @@ def _output_sum(out) -> torch.Tensor:
 
 def profile_forward(model: DeFeatModel, size: tuple[int, int], batch: int, repeats: int, warmup: int,
                     device: torch.device) -> dict:
-    """Bare inference passes: frames/s of DispNet + FeatNet, pairs/s of PoseNet."""
-    model.eval()
+    """Bare inference passes: frames/s of DispNet + FeatNet, pairs/s of PoseNet, in the channels-last layout
+    that :class:`defeat.predict.DeFeatPredictor` runs them in (on a copy: the model keeps its layout)."""
+    nets = copy.deepcopy(model.nets).to(memory_format=torch.channels_last).eval()
     x = _inputs(batch, size, device)["images"]
-    frame, other = x[:, 1], x[:, 2]
-    nets = model.nets
+    frame, other = (t.contiguous(memory_format=torch.channels_last) for t in (x[:, 1], x[:, 2]))
 
     @torch.inference_mode()
     def dense():
