@@ -121,11 +121,11 @@ class DeFeatModel(nn.Module):
         g = generator if generator is not None and generator.device.type == "cpu" else \
             torch.Generator().manual_seed(int(torch.randint(2**62, (1,))))
         B, _, h, w = images.shape
-        M = random_similarity(B, h, w, g, WarpRange(max_shift=self.loss_cfg.known_warp_max_shift))
         lc = self.loss_cfg
+        M = random_similarity(B, h, w, g, WarpRange(max_shift=lc.known_warp_max_shift))
         style = degraded(NightStyle(prob=lc.known_warp_night_prob, polarity=lc.known_warp_polarity), lc.known_warp_degrade)
-        fill = self.loss_cfg.known_warp_fill
-        warped_depth = None if depth is None else warp_image(depth.detach(), M, fill).clamp(min=self.loss_cfg.min_depth)
+        fill = lc.known_warp_fill
+        warped_depth = None if depth is None else warp_image(depth.detach(), M, fill).clamp(min=lc.min_depth)
         return M, night_style(warp_image(images, M, fill), g, style, warped_depth)
 
     def cross_domain(self, cross: dict[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:

@@ -64,7 +64,7 @@ class DeFeatPredictor:
     def __init__(self, cfg: dict, model: DeFeatModel, device: torch.device, source: str = "") -> None:
         self.cfg = cfg
         # Channels-last (NHWC) weights and inputs: oneDNN's convolutions need no layout reorder between
-        # layers, about 1.4x faster inference on the CPU (docs/experiments.md); the outputs are the same.
+        # layers, so inference is faster on the CPU (docs/experiments.md); the outputs are the same.
         self.model = model.to(device, memory_format=torch.channels_last).eval()
         self.device = device
         self.source = source

@@ -167,10 +167,9 @@ def pose_pnp(kp_ref: np.ndarray, depth_ref: np.ndarray, kp_cur: np.ndarray, K: n
     opts = pycolmap.AbsolutePoseEstimationOptions()
     opts.ransac.max_error = float(max_error_px)
     opts.ransac.random_seed = int(seed)
-    opts.ransac.min_num_trials = 100
     need = max(min_inlier_ratio * n, min_inliers) / int(valid.sum())
     opts.ransac.max_num_trials = int(min(opts.ransac.max_num_trials, ransac_trials(need, 3, PNP_CONFIDENCE)))
-    opts.ransac.min_num_trials = min(opts.ransac.min_num_trials, opts.ransac.max_num_trials)
+    opts.ransac.min_num_trials = min(100, opts.ransac.max_num_trials)
     res = pycolmap.estimate_and_refine_absolute_pose(kp_cur[valid], X, colmap_camera(K, hw), opts)
     if res is None or int(res["num_inliers"]) < min_inliers:
         return None
