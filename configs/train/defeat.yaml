@@ -38,8 +38,8 @@ loss:
   feat_warp_trains_features: false
   # ... and depth and pose, as in the paper. While the descriptors were still partly positional (to step ~4400)
   # its depth gradient pulled DispNet away from what the photometric loss finds, and the run trained L_F into
-  # PoseNet only from step 3667 to 6400; with descriptors that find the true match, it helps the night depth
-  # (docs/experiments.md, "L_F into depth again").
+  # PoseNet only from step 3667 to 6400; with descriptors that find the true match it no longer hurts, and it is
+  # the paper's objective (docs/experiments.md, "L_F into depth again" and "A rerun of the same steps").
   feat_warp_trains_depth: true
   # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
