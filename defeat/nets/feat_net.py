@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvBlock, ResidualBlock, check_image, scaled_channels
+from .layers import ConvBlock, ResidualBlock, check_image, scaled_channels, unit_channels
 
 SPP_POOLS = (32, 16, 8, 4)
 STAGE_BLOCKS = (3, 16, 3, 3)
@@ -183,7 +183,7 @@ class FeatNet(nn.Module):
         if self.local is not None:
             local = self.local(self.local_input(x))
             if self.local_mix > 0:
-                out = F.normalize(out, p=2, dim=1) + self.local_mix * F.normalize(local, p=2, dim=1)
+                out = unit_channels(out) + self.local_mix * unit_channels(local)
             else:
                 out = out + local
-        return F.normalize(out, p=2, dim=1)
+        return unit_channels(out)

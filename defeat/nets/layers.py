@@ -88,6 +88,19 @@ def normalise_image(x: torch.Tensor) -> torch.Tensor:
     return (x - 0.45) / 0.225
 
 
+def unit_channels(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """(B, C, H, W) -> the same map with unit L2 norm along C: ``F.normalize(x, dim=1, eps=eps)`` up to rounding.
+
+    Why: on the CPU, ``F.normalize``'s norm over the channel axis of an NCHW map is a strided reduction, about
+    four times the cost (forward and backward) of this sum of squares and reciprocal square root in the
+    training layout. In channels-last layout (the predictor's) the channel axis is contiguous and
+    ``F.normalize`` is the faster, so it is kept there.
+    """
+    if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return torch.nn.functional.normalize(x, p=2, dim=1, eps=eps)
+    return x * torch.rsqrt((x * x).sum(dim=1, keepdim=True).clamp_min(eps * eps))
+
+
 def check_image(x: torch.Tensor, name: str, multiple: int = 1, min_size: int = 1, channels: int = 3) -> None:
     """Raise ValueError unless ``x`` is a (B, channels, H, W) tensor with H, W multiples of ``multiple``."""
     if not isinstance(x, torch.Tensor) or x.dim() != 4 or x.shape[1] != channels:
