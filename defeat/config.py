@@ -101,6 +101,9 @@ class LossConfig:
     # Chance that a 16-px cell of a night-styled view swaps bright and dark (defeat.data.night_style): light
     # that comes from the scene by night inverts local contrast, which no global tone curve does; self-supervised.
     known_warp_polarity: float = 0.0
+    # Chance that a night-styled view is crossed by hard-edged shadows (defeat.data.night_style): edges of the
+    # light, not of the place, that day and night do not share; self-supervised.
+    known_warp_shadows: float = 0.0
     compile: bool = False               # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
 
 
@@ -176,8 +179,9 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"config key 'data.warmup_sequences' names {stray}, which are not in data.sequences")
     if d["warmup_steps"] < 0 or (d["warmup_steps"] > 0 and not d["warmup_sequences"]):
         raise ConfigError("config key 'data.warmup_steps' must be >= 0, and > 0 needs data.warmup_sequences")
-    if not 0.0 <= out["loss"]["known_warp_polarity"] <= 1.0:
-        raise ConfigError(f"config key 'loss.known_warp_polarity' is a chance in [0, 1], got {out['loss']['known_warp_polarity']}")
+    for key in ("known_warp_polarity", "known_warp_shadows"):
+        if not 0.0 <= out["loss"][key] <= 1.0:
+            raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
     xd = out["cross_domain"]
     if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")

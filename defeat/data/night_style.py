@@ -17,6 +17,10 @@ window is darker than its wall by day it is brighter by night. A global tone cur
 never does this; a descriptor of grey-value patterns that has only seen monotonic changes does not
 carry across it.
 
+Optionally (``shadows`` > 0) hard-edged patches of the scene are also darkened before the lighting, as cast
+shadows are: by day the sun draws edges across walls and road that are gone by night, and lamps draw others.
+Such edges show no texture of the place, and a descriptor that keys on them does not carry from day to night.
+
 Given the frame's depth (in training, the network's own prediction: self-supervised), the headlight light
 also falls with the inverse square of the distance, as it does at night: near surfaces stay lit, the far
 street and the sky go dark, which an image-space lobe alone cannot do.
@@ -53,6 +57,12 @@ class NightStyle:
     # brightness inverted (x -> 1 - x); the field is smooth between cells. 0: off, and no draw is made.
     polarity: float = 0.0
     polarity_cell: int = 16
+    # Chance that a darkened sample is crossed by up to ``shadow_count`` hard-edged rectangles (random size,
+    # place and angle) whose light is cut to a share in ``shadow_depth``. 0: off, and no draw is made.
+    shadows: float = 0.0
+    shadow_count: int = 3
+    shadow_size: tuple[float, float] = (0.05, 0.35)   # half-sides, fractions of the image width
+    shadow_depth: tuple[float, float] = (0.2, 0.7)    # light left inside a shadow
 
 
 def degraded(cfg: NightStyle, s: float) -> NightStyle:
@@ -113,6 +123,26 @@ def polarity_field(B: int, H: int, W: int, g: torch.Generator, p: float, cell: i
     return F.interpolate(signs, size=(H, W), mode="bilinear", align_corners=False)
 
 
+def shadow_field(B: int, H: int, W: int, g: torch.Generator, p: float, count: int,
+                 size: tuple[float, float], depth: tuple[float, float], edge_px: float = 0.75) -> torch.Tensor:
+    """(B, 1, H, W) share of the light in (0, 1]: each sample is drawn with chance ``p`` to carry ``count``
+    rectangles (half-sides ``size`` of W, any angle, centres anywhere in the frame), each kept or not with
+    chance 1/2, and the light inside a kept one falls to a share drawn from ``depth``; overlapping shadows
+    multiply. The edges are a logistic ramp ``edge_px`` px wide: sharp, as a cast shadow's."""
+    if not 0.0 <= p <= 1.0 or count < 1 or edge_px <= 0:
+        raise ValueError(f"shadow chance must be in [0, 1], count >= 1 and edge > 0, got {p}, {count}, {edge_px}")
+    u, v = pixel_grid(1, H, W)[0].unbind(-1)                     # (H, W)
+    on = (torch.rand((B, 1, 1, 1), generator=g) < p) & (torch.rand((B, count, 1, 1), generator=g) < 0.5)
+    uc, vc = W * torch.rand((B, count, 1, 1), generator=g), H * torch.rand((B, count, 1, 1), generator=g)
+    a, b = W * _u(g, (B, count, 1, 1), *size), W * _u(g, (B, count, 1, 1), *size)
+    ang = torch.pi * torch.rand((B, count, 1, 1), generator=g)
+    k = _u(g, (B, count, 1, 1), *depth)
+    x = (u - uc) * torch.cos(ang) + (v - vc) * torch.sin(ang)
+    y = -(u - uc) * torch.sin(ang) + (v - vc) * torch.cos(ang)
+    inside = torch.sigmoid((a - x.abs()) / edge_px) * torch.sigmoid((b - y.abs()) / edge_px)
+    return (1 - on.float() * (1 - k) * inside).prod(dim=1, keepdim=True)
+
+
 def invert_where(x: torch.Tensor, field: torch.Tensor) -> torch.Tensor:
     """``x`` (B, C, H, W) in [0, 1] under the field (B, 1, H, W) in [-1, 1]: ``x`` where it is 1, ``1 - x``
     where it is -1, ``field * (x - 1/2) + 1/2`` in between."""
@@ -155,6 +185,9 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     if cfg.polarity > 0:
         flip = polarity_field(B, H, W, g, cfg.polarity, cfg.polarity_cell)
         images = invert_where(images, (dark * flip + (1 - dark)).to(dev))
+    if cfg.shadows > 0:
+        shade = shadow_field(B, H, W, g, cfg.shadows, cfg.shadow_count, cfg.shadow_size, cfg.shadow_depth)
+        images = images * (dark * shade + (1 - dark)).to(dev)
     lo, hi = torch.log(torch.tensor(cfg.gain[0])), torch.log(torch.tensor(cfg.gain[1]))
     gain = torch.exp(_u(g, (B, 1, 1, 1), float(lo), float(hi)))
     tint = _u(g, (B, 3, 1, 1), 1 - cfg.tint, 1 + cfg.tint)

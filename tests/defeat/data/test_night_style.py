@@ -6,7 +6,8 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from defeat.data.night_style import NightStyle, degraded, gaussian_blur, invert_where, night_style, polarity_field
+from defeat.data.night_style import (NightStyle, degraded, gaussian_blur, invert_where, night_style, polarity_field,
+                                     shadow_field)
 
 
 def _img(seed=0, B=3, H=24, W=40):
@@ -131,3 +132,51 @@ def test_polarity_swaps_bright_and_dark_in_darkened_samples_only():
     # off (the default) makes no draw: the output is the one pinned before the option existed
     a = night_style(_img(), torch.Generator().manual_seed(6))
     assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3
+
+
+def _rectangle_reference(H, W, uc, vc, a, b, ang):
+    """Pixel centres strictly inside the rotated rectangle, by its four edge inequalities in float64."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    du, dv = u - uc, v - vc
+    x = du * np.cos(ang) + dv * np.sin(ang)
+    y = -du * np.sin(ang) + dv * np.cos(ang)
+    return (np.abs(x) < a) & (np.abs(y) < b)
+
+
+def test_shadow_field_darkens_rotated_rectangles_with_sharp_edges():
+    B, H, W, n = 48, 40, 64, 3
+    g = torch.Generator().manual_seed(0)
+    f = shadow_field(B, H, W, g, 1.0, n, (0.05, 0.3), (0.3, 0.3), edge_px=1e-3)
+    assert f.shape == (B, 1, H, W) and f.min() > 0 and f.max() <= 1
+    # replay the draws to know each sample's rectangles, then compare with the edge inequalities
+    g = torch.Generator().manual_seed(0)
+    torch.rand((B, 1, 1, 1), generator=g)
+    on = torch.rand((B, n, 1, 1), generator=g) < 0.5
+    uc, vc = W * torch.rand((B, n, 1, 1), generator=g), H * torch.rand((B, n, 1, 1), generator=g)
+    a = W * (0.05 + 0.25 * torch.rand((B, n, 1, 1), generator=g))
+    b = W * (0.05 + 0.25 * torch.rand((B, n, 1, 1), generator=g))
+    ang = torch.pi * torch.rand((B, n, 1, 1), generator=g)
+    for i in range(B):
+        layers = sum(_rectangle_reference(H, W, *(float(t[i, j]) for t in (uc, vc, a, b, ang))).astype(int)
+                     for j in range(n) if on[i, j])
+        expected = 0.3 ** np.asarray(layers, dtype=np.float64)
+        got = f[i, 0].double().numpy()
+        near_edge = np.abs(got - expected) > 1e-3   # pixel centres within a hair of an edge
+        assert near_edge.mean() < 0.01
+    assert (f < 0.99).float().mean() > 0.1        # some light is cut in most samples
+
+
+def test_shadows_only_in_darkened_samples_and_off_makes_no_draw():
+    x = torch.full((16, 3, 24, 40), 0.6)
+    quiet = dict(glare_max=0, shot_noise=(0.0, 0.0), read_noise=(0.0, 0.0), gamma=(1.0, 1.0), blur_sigma=(0.0, 0.0),
+                 falloff_floor=(1.0, 1.0), tint=0.0, gain=(0.5, 0.5))
+    night = night_style(x, torch.Generator().manual_seed(4), NightStyle(prob=1.0, shadows=1.0, **quiet))
+    plain = night_style(x, torch.Generator().manual_seed(4), NightStyle(prob=1.0, **quiet))
+    assert torch.allclose(plain, torch.full_like(plain, 0.3))
+    assert night.max() <= 0.3 + 1e-6 and (night < 0.29).any()    # a uniform frame only gets darker patches
+    day = night_style(x, torch.Generator().manual_seed(4), NightStyle(prob=0.0, shadows=1.0, **quiet))
+    assert torch.allclose(day, day[:, :, :1, :1].expand_as(day))  # day-like samples: uniform, no shadows
+    a = night_style(_img(), torch.Generator().manual_seed(6), NightStyle(shadows=0.0))
+    assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3
+    with pytest.raises(ValueError):
+        shadow_field(1, 8, 8, torch.Generator(), 1.5, 3, (0.1, 0.2), (0.3, 0.5))
