@@ -21,10 +21,14 @@ import numpy as np
 
 from .bench_runner import SyntheticGT
 from .features import (correspondences_from_depth, hamming_distance, l2_distance, sample_descriptors,
-                       sample_negatives, sand_from_distances)
+                       sample_negatives, sand_from_distances, top1_rate)
 
 METHODS = ("featnet", "orb", "sift")
 LOCAL_RADIUS = 25.0  # px at the render resolution (the SAND protocol's local window)
+# The top-1 test: a frame's worth of candidates (about the keypoints the SLAM front end keeps), shared by the
+# source points of a pair; those within FRAME_EXCLUDE_PX of a point's true match are not its competitors.
+FRAME_CANDIDATES = 1000
+FRAME_EXCLUDE_PX = 4.0
 
 
 @dataclass
@@ -106,7 +110,8 @@ def pair_distances(pair: Pair, gts: dict[str, SyntheticGT], featmaps: dict[tuple
     negs = {"global": sample_negatives(dst, hw, n_neg, None, seed=seed + 1),
             "local": sample_negatives(dst, hw, n_neg, LOCAL_RADIUS, seed=seed + 2)}
     M, J = len(dst), n_neg
-    pts_b = np.concatenate([dst, negs["global"].reshape(-1, 2), negs["local"].reshape(-1, 2)])
+    frame = np.stack([rng.integers(0, hw[1], FRAME_CANDIDATES), rng.integers(0, hw[0], FRAME_CANDIDATES)], -1)
+    pts_b = np.concatenate([dst, negs["global"].reshape(-1, 2), negs["local"].reshape(-1, 2), frame.astype(float)])
     nan_b = np.isnan(pts_b).any(1)
     pts_b_safe = np.where(nan_b[:, None], 0.0, pts_b)
     gray_a, gray_b = _gray_u8(ga.image_path(ia)), _gray_u8(gb.image_path(ib))
@@ -132,8 +137,20 @@ def pair_distances(pair: Pair, gts: dict[str, SyntheticGT], featmaps: dict[tuple
             d = dist(a[:, None, :], nb)
             d[~valid_b[off:off + M * J].reshape(M, J)[rows]] = np.nan  # undescribable negative: left out
             res[name] = d
+        off = M + 2 * M * J
+        d = _all_pairs(dist, a, b[off:])
+        near = np.linalg.norm(frame[None, :, :] - dst[rows][:, None, :], axis=-1) < FRAME_EXCLUDE_PX
+        d[near | ~valid_b[None, off:]] = np.nan
+        res["frame"] = d
         out[m] = res
     return out
+
+
+def _all_pairs(dist, a: np.ndarray, b: np.ndarray, rows: int = 32) -> np.ndarray:
+    """(M, K) distances of every descriptor of ``a`` (M, D) to every one of ``b`` (K, D), a block of rows at a
+    time (the broadcast of a whole pair, SIFT's 128 dimensions as float64, would take half a gigabyte)."""
+    return np.concatenate([dist(a[i:i + rows, None, :], b[None]) for i in range(0, len(a), rows)]) if len(a) else \
+        np.zeros((0, len(b)))
 
 
 def score_pairs(pairs: list[Pair], gts: dict[str, SyntheticGT], featmaps: dict[tuple[str, int], np.ndarray],
@@ -147,7 +164,7 @@ def score_pairs(pairs: list[Pair], gts: dict[str, SyntheticGT], featmaps: dict[t
             continue
         counts[pair.kind] = counts.get(pair.kind, 0) + 1
         for m, r in dists.items():
-            slot = pooled.setdefault(pair.kind, {}).setdefault(m, {"pos": [], "global": [], "local": []})
+            slot = pooled.setdefault(pair.kind, {}).setdefault(m, {"pos": [], "global": [], "local": [], "frame": []})
             for key in slot:
                 slot[key].append(r[key])
     out: dict = {}
@@ -159,6 +176,7 @@ def score_pairs(pairs: list[Pair], gts: dict[str, SyntheticGT], featmaps: dict[t
             for name in ("global", "local"):
                 _, mu_neg, auc = sand_from_distances(pos, np.concatenate(slot[name]))
                 rec[f"auc_{name}"], rec[f"mu_neg_{name}"] = auc, mu_neg
+            rec["top1_frame"] = top1_rate(pos, np.concatenate(slot["frame"]))
             out[kind][m] = rec
     return out
 
@@ -196,6 +214,7 @@ def sand_section(ctx) -> dict:
     featmaps = {(c, i): np.load(featdir / f"{c}_{i:06d}.npy") for c, i in frames}
     res = score_pairs(pairs, gts, featmaps, ctx.cfg.feature_points, ctx.cfg.feature_negatives, ctx.cfg.seed)
     res["protocol"] = {"local_radius_px": LOCAL_RADIUS, "negatives": ctx.cfg.feature_negatives,
+                       "frame_candidates": FRAME_CANDIDATES, "frame_exclude_px": FRAME_EXCLUDE_PX,
                        "points_per_pair": ctx.cfg.feature_points, "render_size": list(gts["day"].size),
                        "day_day_gap": 2}
     return res

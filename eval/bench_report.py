@@ -122,7 +122,8 @@ def sand_rows(s: dict) -> list[dict]:
             rec = per[m]
             note = f"{per['pairs']} pairs, {rec['points']} points"
             out += [row("features", f"{kind}, {m}", "AUC global", rec.get("auc_global"), note),
-                    row("features", f"{kind}, {m}", "AUC local", rec.get("auc_local"))]
+                    row("features", f"{kind}, {m}", "AUC local", rec.get("auc_local")),
+                    row("features", f"{kind}, {m}", "top-1 of a frame's 1000 points", rec.get("top1_frame"))]
     return out
 
 

@@ -5,6 +5,9 @@ For ground-truth correspondences src (image 1) -> dst (image 2):
 - mu- : mean distance from the source descriptor to negatives in image 2,
 - AUC : probability that a negative is farther than the true match of the
         same source point (ties count 1/2).
+- top-1 (`top1_rate`): share of source points whose true match is nearer than
+        every one of a frame's worth of candidates (what a nearest-neighbour
+        matcher over a whole frame needs).
 Global negatives lie anywhere in image 2, local ones within `local_radius`
 (25 px) of the true match. The distance-level core (`sand_from_distances`)
 takes any descriptor distance: L2 of float descriptors or Hamming of binary
@@ -30,6 +33,25 @@ def sand_from_distances(d_pos: np.ndarray, d_neg: np.ndarray) -> tuple[float, fl
     farther = (d_neg > d_pos[:, None]) + 0.5 * (d_neg == d_pos[:, None])
     auc = float(farther[present].mean())
     return float(d_pos.mean()), float(d_neg[present].mean()), auc
+
+
+def top1_rate(d_pos: np.ndarray, d_cand: np.ndarray) -> float:
+    """Share of rows whose true match is strictly nearer than every one of its candidates: (M,), (M, K) -> [0, 1].
+
+    Why: matching a keypoint among all of a frame's keypoints needs the true match to be the nearest of
+    hundreds, which an AUC against a few negatives does not show (an AUC of 0.95 still leaves about 5 % of a
+    thousand candidates nearer). NaN marks a missing candidate; a row with none is left out. Ties count
+    against the match (a nearest-neighbour matcher cannot pick it).
+    """
+    d_pos = np.asarray(d_pos, dtype=np.float64)
+    d_cand = np.asarray(d_cand, dtype=np.float64)
+    if d_pos.ndim != 1 or d_cand.ndim != 2 or len(d_cand) != len(d_pos):
+        raise ValueError(f"need d_pos (M,) and d_cand (M, K), got {d_pos.shape} and {d_cand.shape}")
+    rows = ~np.isnan(d_cand).all(axis=1)
+    if not rows.any():
+        raise ValueError("no candidates to rank the true matches against")
+    nearest = np.nanmin(d_cand[rows], axis=1)
+    return float((d_pos[rows] < nearest).mean())
 
 
 def hamming_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -190,6 +190,11 @@ def test_score_pairs_prefers_true_descriptors(tmp_path):
     assert dd["featnet"]["auc_global"] > 0.97 and dd["featnet"]["mu_pos"] < 0.05
     assert dd["orb"]["auc_global"] > 0.9 and dd["sift"]["auc_global"] > 0.9
     assert dd["orb"]["points"] == dd["sift"]["points"] == dd["featnet"]["points"] > 0
+    # among a frame's 1000 points the exact code is nearest almost always; a code of the image row alone never is
+    assert dd["featnet"]["top1_frame"] > 0.9
+    flat = {k: np.repeat(np.linspace(0, 1, h, dtype=np.float32)[None, ::2, None], w // 2, axis=2) for k in maps}
+    flat = {k: np.concatenate([np.cos(v), np.sin(v)]) for k, v in flat.items()}
+    assert score_pairs(pairs, {"day": gt}, flat, n_points=300, n_neg=10)["day-day"]["featnet"]["top1_frame"] < 0.05
     # choose_pairs: day-night partner is the nearest frame when it faces the same way
     p = choose_pairs(gt, gt, 2)
     assert [x.b for x in p if x.kind == "day-night"] == [("night", x.a[1]) for x in p if x.kind == "day-night"]

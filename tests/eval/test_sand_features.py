@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from eval.features import (correspondences_from_depth, hamming_distance, l2_distance, sample_descriptors,
-                           sample_negatives, sand_from_distances, sand_metrics)
+                           sample_negatives, sand_from_distances, sand_metrics, top1_rate)
 
 
 def _unit_map(n, h, w, seed):
@@ -31,6 +31,26 @@ def test_sand_from_distances_matches_loops():
     mu_pos, mu_neg, auc = sand_from_distances(d_pos, d_neg)
     assert mu_pos == pytest.approx(d_pos.mean()) and mu_neg == pytest.approx(np.mean(negs))
     assert auc == pytest.approx(wins / n)
+
+
+def test_top1_rate_matches_a_loop_with_ties_and_missing_candidates():
+    rng = np.random.default_rng(3)
+    d_pos = rng.integers(0, 5, 30).astype(float)
+    d_cand = rng.integers(0, 9, (30, 7)).astype(float)
+    d_cand[4, 2] = np.nan
+    d_cand[9] = np.nan                                  # no candidates: the row is left out
+    hits = rows = 0
+    for i in range(30):
+        present = [c for c in d_cand[i] if not np.isnan(c)]
+        if not present:
+            continue
+        rows += 1
+        hits += all(d_pos[i] < c for c in present)     # a tie is a miss
+    assert top1_rate(d_pos, d_cand) == pytest.approx(hits / rows)
+    with pytest.raises(ValueError):
+        top1_rate(d_pos, np.full((30, 7), np.nan))
+    with pytest.raises(ValueError):
+        top1_rate(d_pos, d_cand[:5])
 
 
 def test_hamming_matches_bit_counting():
