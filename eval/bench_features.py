@@ -149,8 +149,9 @@ def pair_distances(pair: Pair, gts: dict[str, SyntheticGT], featmaps: dict[tuple
 def _all_pairs(dist, a: np.ndarray, b: np.ndarray, rows: int = 32) -> np.ndarray:
     """(M, K) distances of every descriptor of ``a`` (M, D) to every one of ``b`` (K, D), a block of rows at a
     time (the broadcast of a whole pair, SIFT's 128 dimensions as float64, would take half a gigabyte)."""
-    return np.concatenate([dist(a[i:i + rows, None, :], b[None]) for i in range(0, len(a), rows)]) if len(a) else \
-        np.zeros((0, len(b)))
+    if len(a) == 0:
+        return np.zeros((0, len(b)))
+    return np.concatenate([dist(a[i:i + rows, None, :], b[None]) for i in range(0, len(a), rows)])
 
 
 def score_pairs(pairs: list[Pair], gts: dict[str, SyntheticGT], featmaps: dict[tuple[str, int], np.ndarray],

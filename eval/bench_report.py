@@ -111,6 +111,7 @@ def sand_rows(s: dict) -> list[dict]:
     if _err(s):
         return [row("features", "SAND", "AUC global", None, _err(s))]
     out = []
+    n_frame = s.get("protocol", {}).get("frame_candidates", "?")
     for kind in ("day-day", "day-night"):
         per = s.get(kind)
         if per is None:
@@ -123,7 +124,7 @@ def sand_rows(s: dict) -> list[dict]:
             note = f"{per['pairs']} pairs, {rec['points']} points"
             out += [row("features", f"{kind}, {m}", "AUC global", rec.get("auc_global"), note),
                     row("features", f"{kind}, {m}", "AUC local", rec.get("auc_local")),
-                    row("features", f"{kind}, {m}", "top-1 of a frame's 1000 points", rec.get("top1_frame"))]
+                    row("features", f"{kind}, {m}", f"top-1 of a frame's {n_frame} points", rec.get("top1_frame"))]
     return out
 
 
