@@ -91,10 +91,10 @@ def normalise_image(x: torch.Tensor) -> torch.Tensor:
 def unit_channels(x: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """(B, C, H, W) -> the same map with unit L2 norm along C: ``F.normalize(x, dim=1, eps=eps)`` up to rounding.
 
-    Why: on the CPU, ``F.normalize``'s norm over the channel axis of an NCHW map is a strided reduction, about
-    four times the cost (forward and backward) of this sum of squares and reciprocal square root in the
-    training layout. In channels-last layout (the predictor's) the channel axis is contiguous and
-    ``F.normalize`` is the faster, so it is kept there.
+    Why: on the CPU, ``F.normalize``'s norm over the channel axis of an NCHW map (the training layout) is a
+    strided reduction, several times the cost, forward and backward, of this sum of squares and reciprocal
+    square root (docs/experiments.md). In channels-last layout (the predictor's) the channel axis is contiguous
+    and ``F.normalize`` is the faster, so it is kept there.
     """
     if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
         return torch.nn.functional.normalize(x, p=2, dim=1, eps=eps)
