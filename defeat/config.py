@@ -104,6 +104,10 @@ class LossConfig:
     # Chance that a night-styled view is crossed by hard-edged shadows (defeat.data.night_style): edges of the
     # light, not of the place, that day and night do not share; self-supervised.
     known_warp_shadows: float = 0.0
+    # Chance that a night-styled view relights each colour cluster (material) of the frame on its own, some small
+    # ones as light sources (defeat.data.night_style): by night the brightness order of materials changes and
+    # windows light up; self-supervised (clusters of the frame's own colours).
+    known_warp_materials: float = 0.0
     compile: bool = False               # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
 
 
@@ -179,7 +183,7 @@ def validate(cfg: dict) -> dict:
         raise ConfigError(f"config key 'data.warmup_sequences' names {stray}, which are not in data.sequences")
     if d["warmup_steps"] < 0 or (d["warmup_steps"] > 0 and not d["warmup_sequences"]):
         raise ConfigError("config key 'data.warmup_steps' must be >= 0, and > 0 needs data.warmup_sequences")
-    for key in ("known_warp_polarity", "known_warp_shadows"):
+    for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
     xd = out["cross_domain"]

@@ -124,7 +124,8 @@ class DeFeatModel(nn.Module):
         lc = self.loss_cfg
         M = random_similarity(B, h, w, g, WarpRange(max_shift=lc.known_warp_max_shift))
         style = degraded(NightStyle(prob=lc.known_warp_night_prob, polarity=lc.known_warp_polarity,
-                                     shadows=lc.known_warp_shadows), lc.known_warp_degrade)
+                                     shadows=lc.known_warp_shadows, materials=lc.known_warp_materials),
+                         lc.known_warp_degrade)
         fill = lc.known_warp_fill
         warped_depth = None if depth is None else warp_image(depth.detach(), M, fill).clamp(min=lc.min_depth)
         return M, night_style(warp_image(images, M, fill), g, style, warped_depth)

@@ -21,6 +21,13 @@ Optionally (``shadows`` > 0) hard-edged patches of the scene are also darkened b
 shadows are: by day the sun draws edges across walls and road that are gone by night, and lamps draw others.
 Such edges show no texture of the place, and a descriptor that keys on them does not carry from day to night.
 
+Optionally (``materials`` > 0) each material of the scene is relit on its own: by night the light on a surface
+depends on which lamps reach it and on what it is made of, so the brightness order of two materials that day
+shows is not kept (a wall darker than the road, the road than the sky, may come out the other way), and some
+small dark materials become light sources (windows lit from inside, a car's lamps). The materials are clusters
+of the frame's own colours (a few k-means steps), so all windows of one facade change together; nothing but
+the frame itself is read.
+
 Given the frame's depth (in training, the network's own prediction: self-supervised), the headlight light
 also falls with the inverse square of the distance, as it does at night: near surfaces stay lit, the far
 street and the sky go dark, which an image-space lobe alone cannot do.
@@ -63,6 +70,17 @@ class NightStyle:
     shadow_count: int = 3
     shadow_size: tuple[float, float] = (0.05, 0.35)   # half-sides, fractions of the image width
     shadow_depth: tuple[float, float] = (0.2, 0.7)    # light left inside a shadow
+    # Chance that a darkened sample has its ``material_count`` colour clusters relit one by one: each scaled by
+    # a gain from ``material_gain`` (log-uniform), and each covering at most ``emitter_area`` of the frame and
+    # mostly darker than its surroundings turned, with chance ``emitter_prob``, into a light source of a level
+    # from ``emitter_level``. 0: off, and no draw is made.
+    materials: float = 0.0
+    material_count: int = 12
+    material_gain: tuple[float, float] = (0.15, 2.0)
+    emitter_prob: float = 0.5
+    emitter_area: float = 0.12
+    emitter_window: int = 7                  # px: half-side of the neighbourhood an emitter is darker than
+    emitter_level: tuple[float, float] = (0.5, 1.0)
 
 
 def degraded(cfg: NightStyle, s: float) -> NightStyle:
@@ -143,6 +161,73 @@ def shadow_field(B: int, H: int, W: int, g: torch.Generator, p: float, count: in
     return (1 - on.float() * (1 - k) * inside).prod(dim=1, keepdim=True)
 
 
+def colour_clusters(images: torch.Tensor, g: torch.Generator, k: int, iters: int = 3, stride: int = 3) -> torch.Tensor:
+    """(B, H, W) label in [0, k) of each pixel's colour cluster: k-means in RGB, started from k pixels' colours
+    (one at random, then each the farthest from those chosen), ``iters`` assignment and update steps on every
+    ``stride``-th pixel of every ``stride``-th row (a cluster left empty keeps its centre), then every pixel given
+    its nearest centre."""
+    if k < 1 or iters < 1:
+        raise ValueError(f"cluster count and iterations must be >= 1, got {k} and {iters}")
+    B, C, H, W = images.shape
+    full = images.detach().float().cpu().reshape(B, C, H * W).transpose(1, 2)   # (B, N, 3)
+    x = images.detach().float().cpu()[..., ::stride, ::stride].reshape(B, C, -1).transpose(1, 2)
+    n = x.shape[1]
+    # farthest-point start from one random pixel: rare colours (a facade's windows) get a centre of their own
+    first = torch.randint(0, n, (B, 1), generator=g)
+    centres = torch.gather(x, 1, first[..., None].expand(B, 1, C))
+    near = torch.cdist(x, centres)[..., 0]                                       # (B, N)
+    for _ in range(k - 1):
+        far = near.argmax(dim=1, keepdim=True)
+        c = torch.gather(x, 1, far[..., None].expand(B, 1, C))
+        centres = torch.cat([centres, c], dim=1)
+        near = torch.minimum(near, torch.cdist(x, c)[..., 0])
+    for _ in range(iters):
+        label = torch.cdist(x, centres).argmin(dim=2)                            # (B, N)
+        onehot = F.one_hot(label, k).float()                                     # (B, N, k)
+        count = onehot.sum(dim=1)[..., None]                                     # (B, k, 1)
+        mean = onehot.transpose(1, 2) @ x / count.clamp(min=1)
+        centres = torch.where(count > 0, mean, centres)
+    return torch.cdist(full, centres).argmin(dim=2).view(B, H, W)
+
+
+def material_light(images: torch.Tensor, g: torch.Generator, cfg: NightStyle) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                      torch.Tensor]:
+    """Per-material relighting of (B, 3, H, W) images in [0, 1] (drawn for every sample; the caller keeps it
+    for the darkened ones).
+
+    Returns:
+        gain (B, 1, H, W): the factor on each pixel's reflected light (1 where a sample is not relit);
+        emit (B, 3, H, W): the light an emitting pixel shows instead, in [0, 1];
+        emitting (B, 1, H, W): 1 where a pixel is a light source, else 0.
+    """
+    if not 0.0 <= cfg.materials <= 1.0 or not 0.0 <= cfg.emitter_prob <= 1.0:
+        raise ValueError(f"material and emitter chances must be in [0, 1], got {cfg.materials}, {cfg.emitter_prob}")
+    B, _, H, W = images.shape
+    k = cfg.material_count
+    label = colour_clusters(images, g, k)
+    on = (torch.rand((B, 1), generator=g) < cfg.materials).float()
+    lo, hi = torch.log(torch.tensor(cfg.material_gain[0])), torch.log(torch.tensor(cfg.material_gain[1]))
+    gains = torch.exp(_u(g, (B, k), float(lo), float(hi)))
+    flat = (label.view(B, -1) + k * torch.arange(B).view(B, 1)).view(-1)         # (B * N,) sample-wise labels
+    pixels = torch.bincount(flat, minlength=B * k).view(B, k).float()
+    area = pixels / (H * W)                                                      # (B, k) share of the frame
+    grey = images.detach().float().cpu().mean(dim=1, keepdim=True)              # (B, 1, H, W)
+    r = cfg.emitter_window
+    around = F.avg_pool2d(F.pad(grey, (r, r, r, r), mode="replicate"), 2 * r + 1, stride=1)
+    hole = (grey < around - 0.03).float().view(-1)                              # darker than what surrounds it
+    holes = torch.bincount(flat, weights=hole, minlength=B * k).view(B, k) / pixels.clamp(min=1)
+    # small materials that are mostly darker than their surroundings (by day a window in its wall) may light up
+    emits = (torch.rand((B, k), generator=g) < cfg.emitter_prob) & (area <= cfg.emitter_area) & (holes > 0.5)
+    level = _u(g, (B, k, 1), *cfg.emitter_level) * _u(g, (B, k, 3), 0.6, 1.0)  # warm or cold, never black
+    per_gain = on * gains + (1 - on)
+    pick = label.view(B, H * W)
+    gain = torch.gather(per_gain, 1, pick).view(B, 1, H, W)
+    emitting = torch.gather(on * emits.float(), 1, pick).view(B, 1, H, W)
+    emit = torch.gather(level.transpose(1, 2), 2, pick[:, None].expand(B, 3, H * W)).view(B, 3, H, W)
+    # a lit window keeps a little of its texture: its brightest pixels the brightest
+    return gain, emit * (0.85 + 0.15 * grey), emitting
+
+
 def invert_where(x: torch.Tensor, field: torch.Tensor) -> torch.Tensor:
     """``x`` (B, C, H, W) in [0, 1] under the field (B, 1, H, W) in [-1, 1]: ``x`` where it is 1, ``1 - x``
     where it is -1, ``field * (x - 1/2) + 1/2`` in between."""
@@ -188,6 +273,10 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     if cfg.shadows > 0:
         shade = shadow_field(B, H, W, g, cfg.shadows, cfg.shadow_count, cfg.shadow_size, cfg.shadow_depth)
         images = images * (dark * shade + (1 - dark)).to(dev)
+    if cfg.materials > 0:
+        m_gain, emit, emitting = material_light(images, g, cfg)
+        images = (images * (dark * m_gain + (1 - dark)).to(dev)).clamp(0, 1)
+        emitting = dark * emitting
     lo, hi = torch.log(torch.tensor(cfg.gain[0])), torch.log(torch.tensor(cfg.gain[1]))
     gain = torch.exp(_u(g, (B, 1, 1, 1), float(lo), float(hi)))
     tint = _u(g, (B, 3, 1, 1), 1 - cfg.tint, 1 + cfg.tint)
@@ -197,6 +286,8 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     light = dark * light + (1 - dark) * _u(g, (B, 1, 1, 1), 0.7, 1.2)   # day-like samples: exposure jitter only
     glare = dark * _glare(B, H, W, g, cfg.glare_max, cfg.glare_amp)
     x = images * light.to(dev) + glare.to(dev)
+    if cfg.materials > 0:                       # light sources shine whatever the scene's lighting
+        x = x * (1 - emitting.to(dev)) + emit.to(dev) * emitting.to(dev)
     x = gaussian_blur(x.clamp(0, 1), _u(g, (B,), *cfg.blur_sigma))
     shot = _u(g, (B, 1, 1, 1), *cfg.shot_noise).to(dev)
     read = _u(g, (B, 1, 1, 1), *cfg.read_noise).to(dev)

@@ -75,7 +75,7 @@ def test_checkpoint_compatibility_reads_missing_keys_as_defaults_and_ignores_fea
     check_compatible(nofeat, load_config(None, ["model.use_features=false", "model.feat_local=true"]), "nofeat.pt")
 
 
-@pytest.mark.parametrize("key", ["known_warp_polarity", "known_warp_shadows"])
+@pytest.mark.parametrize("key", ["known_warp_polarity", "known_warp_shadows", "known_warp_materials"])
 def test_known_warp_chances_must_lie_in_the_unit_interval(key):
     assert validate({"loss": {key: 0.5}})["loss"][key] == 0.5
     with pytest.raises(ConfigError, match=rf"'loss\.{key}' is a chance in \[0, 1\]"):

@@ -6,8 +6,8 @@ import pytest
 import torch
 from scipy.ndimage import gaussian_filter
 
-from defeat.data.night_style import (NightStyle, degraded, gaussian_blur, invert_where, night_style, polarity_field,
-                                     shadow_field)
+from defeat.data.night_style import (NightStyle, colour_clusters, degraded, gaussian_blur, invert_where, material_light,
+                                     night_style, polarity_field, shadow_field)
 
 
 def _img(seed=0, B=3, H=24, W=40):
@@ -180,3 +180,71 @@ def test_shadows_only_in_darkened_samples_and_off_makes_no_draw():
     assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3
     with pytest.raises(ValueError):
         shadow_field(1, 8, 8, torch.Generator(), 1.5, 3, (0.1, 0.2), (0.3, 0.5))
+
+
+def _facades(B=6, H=48, W=96, seed=0):
+    """Frames of flat-coloured blocks (random colours, one per 8 x 16 tile from a palette of 5) and the palette
+    index of every pixel."""
+    g = torch.Generator().manual_seed(seed)
+    palette = torch.rand(B, 5, 3, generator=g)
+    tiles = torch.randint(0, 5, (B, H // 8, W // 16), generator=g)
+    index = tiles.repeat_interleave(8, dim=1).repeat_interleave(16, dim=2)         # (B, H, W)
+    img = torch.gather(palette, 1, index.view(B, -1, 1).expand(B, H * W, 3)).view(B, H, W, 3).permute(0, 3, 1, 2)
+    return img.contiguous(), index
+
+
+def test_colour_clusters_recover_a_partition_of_flat_colours():
+    img, index = _facades()
+    label = colour_clusters(img, torch.Generator().manual_seed(1), k=5)
+    assert label.shape == index.shape and label.dtype == torch.int64
+    for b in range(img.shape[0]):
+        # the same partition: each colour to one label and each label to one colour, checked pixel pair by pair
+        pairs = {(int(i), int(l)) for i, l in zip(index[b].flatten(), label[b].flatten())}
+        present = {i for i, _ in pairs}
+        assert len(pairs) == len(present) == len({l for _, l in pairs})
+    with pytest.raises(ValueError):
+        colour_clusters(img, torch.Generator(), k=0)
+
+
+def _windows(B=4, H=48, W=96):
+    """A bright wall with dark 4 x 2 px windows on an 8 px grid: the windows an eighth of the frame."""
+    img = torch.full((B, 3, H, W), 0.7)
+    win = torch.zeros(H, W, dtype=torch.bool)
+    for v in range(2, H, 8):
+        for u in range(2, W, 8):
+            win[v:v + 4, u:u + 2] = True
+    img[:, :, win] = 0.1
+    return img, win
+
+
+def test_material_light_turns_dark_windows_into_light_sources_and_keeps_materials_whole():
+    img, win = _windows()
+    cfg = NightStyle(materials=1.0, material_count=2, emitter_prob=1.0, emitter_area=0.2, emitter_level=(0.9, 0.9))
+    gain, emit, emitting = material_light(img, torch.Generator().manual_seed(0), cfg)
+    assert gain.shape == emitting.shape == (4, 1, 48, 96) and emit.shape == img.shape
+    assert torch.equal(emitting[:, 0].bool(), win.expand(4, -1, -1))            # the windows, and nothing else
+    for b in range(4):                                                          # one gain per material
+        assert gain[b, 0][win].unique().numel() == 1 and gain[b, 0][~win].unique().numel() == 1
+    assert emit[emitting.expand_as(emit).bool()].min() >= 0.9 * 0.6 * 0.85 - 1e-6
+    # larger than the area cap: no light source; with chance 0: nothing relit
+    capped = material_light(img, torch.Generator().manual_seed(0), NightStyle(materials=1.0, material_count=2,
+                                                                             emitter_prob=1.0, emitter_area=0.05))
+    assert capped[2].sum() == 0
+    off = material_light(img, torch.Generator().manual_seed(0), NightStyle(materials=0.0, material_count=2))
+    assert torch.equal(off[0], torch.ones_like(off[0])) and off[2].sum() == 0
+    with pytest.raises(ValueError):
+        material_light(img, torch.Generator(), NightStyle(materials=1.5))
+
+
+def test_materials_light_windows_above_their_wall_in_darkened_samples_only():
+    img, win = _windows(B=8)
+    quiet = dict(glare_max=0, shot_noise=(0.0, 0.0), read_noise=(0.0, 0.0), gamma=(1.0, 1.0), blur_sigma=(0.0, 0.0),
+                 falloff_floor=(1.0, 1.0), tint=0.0, gain=(0.3, 0.3), material_count=2, emitter_prob=1.0,
+                 emitter_area=0.2)
+    night = night_style(img, torch.Generator().manual_seed(3), NightStyle(prob=1.0, materials=1.0, **quiet))
+    grey = night.mean(dim=1)
+    assert (grey[:, win].min(dim=1).values > grey[:, ~win].max(dim=1).values).all()   # lit from inside
+    day = night_style(img, torch.Generator().manual_seed(3), NightStyle(prob=0.0, materials=1.0, **quiet))
+    assert (day.mean(dim=1)[:, win].max(dim=1).values < day.mean(dim=1)[:, ~win].min(dim=1).values).all()
+    a = night_style(_img(), torch.Generator().manual_seed(6), NightStyle(materials=0.0))
+    assert abs(a.double().sum().item() - 2134.8433818304798) < 1e-3             # off: no draw
