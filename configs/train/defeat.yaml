@@ -36,11 +36,12 @@ loss:
   # L_F steers depth and pose; the descriptors are left to the contrastive terms (through L_F they drift
   # towards smooth, positional codes; docs/experiments.md, "first ablation reading"). Not the official code's.
   feat_warp_trains_features: false
-  # ... and depth and pose, as in the paper. While the descriptors were still partly positional (to step ~4400)
-  # its depth gradient pulled DispNet away from what the photometric loss finds, and the run trained L_F into
-  # PoseNet only from step 3667 to 6400; with descriptors that find the true match it no longer hurts, and it is
-  # the paper's objective (docs/experiments.md, "L_F into depth again" and "A rerun of the same steps").
-  feat_warp_trains_depth: true
+  # ... and the pose only, not depth (steps 3667-6400 and from 8800 of the committed run). Through L_F's depth
+  # gradient, descriptors that are still largely a code of position pull DispNet away from what the photometric
+  # loss finds; with the relit views below the descriptors' positional share rose and the night depth got
+  # steadily worse on two towns the run never sees, and stopped getting worse with this off (docs/experiments.md,
+  # "Night relit per material"; from 6400 to 8800 it was on, the paper's objective).
+  feat_warp_trains_depth: false
   # Eight times the video terms' weight: at equal weight the descriptors drift back towards pixel position as
   # the one-frame positives train them (docs/experiments.md, "known-warp weight").
   known_warp_weight: 2.0
@@ -52,6 +53,11 @@ loss:
   known_warp_fill: reflection
   known_warp_degrade: 0.4
   positive_margin: 0.1
+  # From step 8000 of the committed run: half the darkened views relight each colour cluster of the frame on
+  # its own and turn small dark ones into light sources (lit windows). A global tone curve keeps the brightness
+  # order of materials, and night does not; across day and night the descriptors gained more from this than from
+  # any other change, within a condition they lost a little (docs/experiments.md, "Night relit per material").
+  known_warp_materials: 0.5
   compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
 train:
   batch_size: 4
