@@ -169,8 +169,9 @@ def colour_clusters(images: torch.Tensor, g: torch.Generator, k: int, iters: int
     if k < 1 or iters < 1:
         raise ValueError(f"cluster count and iterations must be >= 1, got {k} and {iters}")
     B, C, H, W = images.shape
-    full = images.detach().float().cpu().reshape(B, C, H * W).transpose(1, 2)   # (B, N, 3)
-    x = images.detach().float().cpu()[..., ::stride, ::stride].reshape(B, C, -1).transpose(1, 2)
+    img = images.detach().float().cpu()
+    full = img.reshape(B, C, H * W).transpose(1, 2)                               # (B, N, 3)
+    x = img[..., ::stride, ::stride].reshape(B, C, -1).transpose(1, 2)
     n = x.shape[1]
     # farthest-point start from one random pixel: rare colours (a facade's windows) get a centre of their own
     first = torch.randint(0, n, (B, 1), generator=g)
@@ -287,7 +288,8 @@ def night_style(images: torch.Tensor, g: torch.Generator, cfg: NightStyle = Nigh
     glare = dark * _glare(B, H, W, g, cfg.glare_max, cfg.glare_amp)
     x = images * light.to(dev) + glare.to(dev)
     if cfg.materials > 0:                       # light sources shine whatever the scene's lighting
-        x = x * (1 - emitting.to(dev)) + emit.to(dev) * emitting.to(dev)
+        e = emitting.to(dev)
+        x = x * (1 - e) + emit.to(dev) * e
     x = gaussian_blur(x.clamp(0, 1), _u(g, (B,), *cfg.blur_sigma))
     shot = _u(g, (B, 1, 1, 1), *cfg.shot_noise).to(dev)
     read = _u(g, (B, 1, 1, 1), *cfg.read_noise).to(dev)
