@@ -35,6 +35,12 @@ class DataConfig:
     # mixed with night frames that start is far slower, so a run may learn on day frames first.
     warmup_sequences: list[str] = field(default_factory=list)
     warmup_steps: int = 0
+    # Night runs (sequence condition "night"): divide the frames the losses compare by the light that moves with
+    # the camera (the headlights), estimated from the run's own frames as their per-pixel median brightness
+    # (defeat.data.triplets.camera_light). That light stays put in the image while the road moves through it,
+    # so without this the photometric loss is lowest where the lit road ahead shows no motion, i.e. far away.
+    # The networks still see the frames as they are. Self-supervised: nothing but the run's frames is read.
+    camera_light: bool = False
 
 
 @dataclass(frozen=True)
@@ -176,6 +182,9 @@ def validate(cfg: dict) -> dict:
     if d["split"] is not None and (d["sequences"] or d["warmup_steps"]):
         raise ConfigError("config key 'data.split' trains on the split's frames: set data.sequences: [] "
                           "(and no data.warmup_steps)")
+    if d["split"] is not None and d["camera_light"]:
+        raise ConfigError("config key 'data.camera_light' estimates each night run's light from its own frames; "
+                          "a data.split is read per batch: train on data.sequences instead")
     if d["split"] is None and not d["sequences"] and out["train"]["objective"] != "cross_domain":
         raise ConfigError("config key 'data.sequences' is empty: name the sequences to train on, or a data.split")
     stray = [n for n in d["warmup_sequences"] if n not in d["sequences"]]

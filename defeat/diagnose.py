@@ -20,8 +20,10 @@ Writes FILE.json with:
   same on the RGB images, is the control (its minimum must be at 1 for any model);
 - ``depth_spearman`` and ``depth_abs_rel``: rank correlation of DispNet's depth with the rendered depth
   and its median-scaled abs_rel (depth under 80 m; the sky excluded), the mean over the N frames;
-  ``pose_translation_cos``: cosine between PoseNet's translation for (t, t+1) and the true one, mean over
-  the pairs (both at the trained size). A run whose depth and pose never bootstrapped shows Spearman and
+  ``depth_by_range``: the same abs_rel within bands of true depth (``edges_m``; each frame median-scaled as a
+  whole), with each band's share of the scored pixels, so a model that is right in the middle distance and wrong
+  up close shows it; ``pose_translation_cos``: cosine between PoseNet's translation for (t, t+1) and the true
+  one, mean over the pairs (both at the trained size). A run whose depth and pose never bootstrapped shows Spearman and
   cosine near 0;
 - ``patch_reference``: the same two feature scores of a descriptor nobody trained, the normalised 7x7 grey
   patch (:mod:`defeat.patch_reference`), on the same frames and matches: what plain local appearance reaches;
@@ -61,6 +63,7 @@ MIN_FLOW_PX = 5.0        # at the network size: below it the same pixel nearly i
 OCCLUSION_TOL = 0.05     # relative depth agreement of a match with frame t+1's depth (as eval.features)
 BATCH = 8
 MAX_EVAL_DEPTH = 80.0    # metres: depth scores leave out the sky and the far end (as eval.depth --max-depth 80)
+DEPTH_BANDS = (0.0, 5.0, 10.0, 20.0, 40.0, MAX_EVAL_DEPTH)  # metres: bands of true depth for depth_by_range
 
 
 # -- the two scores ----------------------------------------------------------------------------
@@ -252,18 +255,44 @@ def depth_scores(pred_depth: np.ndarray, gt_depth: np.ndarray, max_depth: float 
     return rho, rel
 
 
+def depth_range_sums(pred_depth: np.ndarray, gt_depth: np.ndarray, edges: tuple[float, ...] = DEPTH_BANDS
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per band of true depth ``[edges[i], edges[i + 1])``: scored pixels (n_bands,) and the sum of their abs_rel
+    (n_bands,), the prediction median-scaled over the whole frame and clipped as :func:`depth_scores` does
+    (pixels at or beyond the last edge, or without depth, are left out)."""
+    max_depth = float(edges[-1])
+    m = (gt_depth > 1e-3) & (gt_depth < max_depth) & np.isfinite(pred_depth)
+    g, p = gt_depth[m].astype(np.float64), pred_depth[m].astype(np.float64)
+    if g.size == 0:
+        return np.zeros(len(edges) - 1), np.zeros(len(edges) - 1)
+    p = np.clip(p * (np.median(g) / np.median(p)), 1e-3, max_depth)
+    band = np.searchsorted(np.asarray(edges, np.float64), g, side="right") - 1
+    n = np.bincount(band, minlength=len(edges) - 1)[: len(edges) - 1]
+    rel = np.bincount(band, weights=np.abs(p - g) / g, minlength=len(edges) - 1)[: len(edges) - 1]
+    return n.astype(np.float64), rel
+
+
+def _by_range(pred_depths: list[np.ndarray], gt_depths: list[np.ndarray]) -> dict:
+    """:func:`depth_range_sums` pooled over frames: each band's share of the pixels and its mean abs_rel."""
+    sums = [depth_range_sums(p, g) for p, g in zip(pred_depths, gt_depths)]
+    n, rel = sum(s[0] for s in sums), sum(s[1] for s in sums)
+    return {"edges_m": list(DEPTH_BANDS), "share": (n / max(n.sum(), 1)).tolist(),
+            "abs_rel": [float(r / c) if c else None for r, c in zip(rel, n)]}
+
+
 def geometry_scores(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.Tensor, pairs: list[tuple[int, int]],
                     T_true: list[np.ndarray]) -> dict:
-    """Depth (``depth_spearman``, ``depth_abs_rel``) of ``images`` and PoseNet's translation direction
-    (``pose_translation_cos``) for each (a, b) of ``pairs`` against ``T_true`` (T_b_a)."""
+    """Depth (``depth_spearman``, ``depth_abs_rel``, ``depth_by_range``) of ``images`` and PoseNet's translation
+    direction (``pose_translation_cos``) for each (a, b) of ``pairs`` against ``T_true`` (T_b_a)."""
     depth = torch.cat([pred.depth_and_features(images[i:i + BATCH])[0] for i in range(0, len(images), BATCH)])
-    scores = np.array([depth_scores(d[0].float().numpy(), g.numpy()) for d, g in zip(depth, depths)])
+    pd, gd = [d[0].float().numpy() for d in depth], [g.numpy() for g in depths]
+    scores = np.array([depth_scores(p, g) for p, g in zip(pd, gd)])
     a, b = zip(*pairs)
     T = pred.relative_pose(images[list(a)], images[list(b)])
     t, tg = T[:, :3, 3], np.stack([x[:3, 3] for x in T_true])
     cos = (t * tg).sum(1) / np.maximum(np.linalg.norm(t, axis=1) * np.linalg.norm(tg, axis=1), 1e-12)
     return {"depth_spearman": float(scores[:, 0].mean()), "depth_abs_rel": float(scores[:, 1].mean()),
-            "pose_translation_cos": float(cos.mean())}
+            "depth_by_range": _by_range(pd, gd), "pose_translation_cos": float(cos.mean())}
 
 
 def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[int, int]) -> dict:
@@ -373,8 +402,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     geometry = (f"depth Spearman {r['depth_spearman']:.3f}, abs_rel {r['depth_abs_rel']:.3f}; PoseNet translation "
                 f"cosine {r['pose_translation_cos']:.3f}; wrote {args.out}")
+    br = r["depth_by_range"]
+    bands = ", ".join(f"{lo:g}-{hi:g} m {'n/a' if a is None else f'{a:.3f}'} ({w:.0%})"
+                      for lo, hi, a, w in zip(br["edges_m"], br["edges_m"][1:], br["abs_rel"], br["share"]))
     if r.get("features") is False:
-        print(f"{r['sequence']} ({r['pairs']} pairs, no FeatNet): {geometry}")
+        print(f"{r['sequence']} ({r['pairs']} pairs, no FeatNet): {geometry}\n  abs_rel by true depth: {bands}")
         return 0
     tmr = "n/a" if r["true_match_rate"] is None else f"{r['true_match_rate']:.3f}"
     print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
@@ -384,6 +416,7 @@ def main(argv: list[str] | None = None) -> int:
     ref_tmr = "n/a" if ref["true_match_rate"] is None else f"{ref['true_match_rate']:.3f}"
     print(f"  reference, {ref['descriptor']} (not trained): positional share {ref['positional_share']:.3f}, "
           f"true match beats same pixel {ref_tmr}")
+    print(f"  abs_rel by true depth (share of pixels): {bands}")
     return 0
 
 

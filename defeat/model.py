@@ -55,7 +55,8 @@ class DeFeatModel(nn.Module):
 
     def forward(self, images: torch.Tensor | None, K: torch.Tensor | None, net_in: torch.Tensor | None = None,
                 generator: torch.Generator | None = None,
-                cross: dict[str, torch.Tensor] | None = None, step: int | None = None) -> dict[str, torch.Tensor]:
+                cross: dict[str, torch.Tensor] | None = None, step: int | None = None,
+                light: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Loss terms of a batch of triplets.
 
         Args:
@@ -66,6 +67,8 @@ class DeFeatModel(nn.Module):
                 (its weight is ``cross_domain.weight``), or None. With ``images`` None only this term is
                 computed (``train.objective: cross_domain``).
             step: the training step, for ``loss.feat_warp_warmup`` (None: warm-up over).
+            light: (B, 1, h, w) divisor of the frames the photometric terms compare (``data.camera_light``: the
+                light that moves with the camera), or None.
         Returns:
             the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...), with
             "cross_domain" (unweighted) when ``cross`` is given and "known_warp" (unweighted) when
@@ -78,7 +81,8 @@ class DeFeatModel(nn.Module):
             return {"cross_domain": c, "loss": self.cross_cfg["weight"] * c}
         net_in = images if net_in is None else net_in
         B = images.shape[0]
-        frames = {k: images[:, i] for i, k in enumerate((-1, 0, 1))}
+        lit = images if light is None else images / light[:, None]
+        frames = {k: lit[:, i] for i, k in enumerate((-1, 0, 1))}
         inputs = {k: net_in[:, i] for i, k in enumerate((-1, 0, 1))}
         disps = self.nets["disp"](inputs[0])
         # Both support poses in one PoseNet call, each pair in temporal order (t-1 -> t, t -> t+1), as

@@ -56,7 +56,7 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets |
         if d["max_frames"]:
             idx = idx[: d["max_frames"]]
         seqs.append(seq.subset(idx) if len(idx) != len(seq) else seq)
-    return TripletSet(seqs, tuple(d["size"]), d["frame_gap"])
+    return TripletSet(seqs, tuple(d["size"]), d["frame_gap"], light=d["camera_light"])
 
 
 def split_data(d: dict, data_root: str | None) -> SplitTriplets:
@@ -204,7 +204,7 @@ class Trainer:
         amp = self.cfg["train"]["amp"] and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
             out = self.model(b["images"], b["K"], b["net_in"], generator=g, cross=self.cross_batch(self.step),
-                             step=self.step)
+                             step=self.step, light=b.get("light"))
         loss = out["loss"].float()
         finite = torch.isfinite(loss).float()
         if self.world > 1:  # every rank must agree to skip, or DDP would deadlock

@@ -25,6 +25,26 @@ def resize_image(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def camera_light(frames: torch.Tensor, sigma: float = 2.0) -> torch.Tensor:
+    """The light that moves with the camera, as a divisor >= 1 of one run's frames.
+
+    Headlights light the road ahead the same way in every frame, so the per-pixel median brightness of a run
+    shows their pattern; scaled by its own median over the image and floored at 1, it brightens nothing and
+    takes the extra light off where the headlights add it (dark regions are left as they are, their noise not
+    amplified). Blurred by ``sigma`` px so that no scene texture is copied into it.
+
+    Args:
+        frames: (N, 3, h, w) the run's frames in [0, 1].
+    Returns:
+        (1, h, w) float32, >= 1.
+    """
+    grey = frames.mean(dim=1).flatten(1)                              # (N, h * w)
+    median = grey.median(dim=0).values.view(frames.shape[-2:]).numpy()  # lower median for an even N
+    smooth = cv2.GaussianBlur(median, (0, 0), sigma, borderType=cv2.BORDER_REFLECT) if sigma > 0 else median
+    level = max(float(np.median(smooth)), 1e-6)
+    return torch.from_numpy(np.maximum(smooth / level, 1.0).astype(np.float32))[None]
+
+
 class TripletSet:
     """All (t-k, t, t+k) triplets of one or more sequences, cached at network resolution.
 
@@ -32,13 +52,17 @@ class TripletSet:
         sequences: the sequences to draw from (triplets never straddle two).
         size: (h, w) network input size.
         frame_gap: k.
+        light: estimate the camera's own light of each night sequence (:func:`camera_light`; ``data.camera_light``),
+            returned by :meth:`batch` as "light".
     """
 
-    def __init__(self, sequences: Seq[Sequence], size: tuple[int, int], frame_gap: int = 1) -> None:
+    def __init__(self, sequences: Seq[Sequence], size: tuple[int, int], frame_gap: int = 1,
+                 light: bool = False) -> None:
         self.size = (int(size[0]), int(size[1]))
         self.images: list[torch.Tensor] = []   # per sequence (N, 3, h, w) float32
         self.K: list[torch.Tensor] = []        # per sequence (3, 3) float32 at network resolution
         self.index: list[tuple[int, int]] = []  # (sequence, target frame)
+        self.light: list[torch.Tensor] | None = [] if light else None  # per sequence (1, h, w), ones by day
         for s, seq in enumerate(sequences):
             if len(seq) < 2 * frame_gap + 1:
                 raise ValueError(f"sequence {seq.name} at {seq.root} has {len(seq)} frames; "
@@ -47,6 +71,9 @@ class TripletSet:
             self.images.append(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous())
             self.K.append(torch.from_numpy(scale_intrinsics(seq.K, seq.size, self.size)).float())
             self.index += [(s, t) for t in range(frame_gap, len(seq) - frame_gap)]
+            if self.light is not None:
+                self.light.append(camera_light(self.images[-1]) if seq.condition == "night"
+                                  else torch.ones(1, *self.size))
         self.gap = frame_gap
 
     def __len__(self) -> int:
@@ -56,17 +83,24 @@ class TripletSet:
         """Stack triplets ``ids``.
 
         Returns:
-            dict with "images" (B, 3, 3, h, w) ordered (t-k, t, t+k) and "K" (B, 3, 3).
-            Flipped samples (``flip[b]`` true) mirror all three frames and move cx accordingly.
+            dict with "images" (B, 3, 3, h, w) ordered (t-k, t, t+k) and "K" (B, 3, 3), and with ``light`` set
+            "light" (B, 1, h, w). Flipped samples (``flip[b]`` true) mirror all three frames (and their light)
+            and move cx accordingly.
         """
-        imgs, Ks = [], []
+        imgs, Ks, lights = [], [], []
         for b, i in enumerate(ids):
             s, t = self.index[i]
             trip = self.images[s][[t - self.gap, t, t + self.gap]]
-            trip, K = maybe_flip(trip, self.K[s], flip is not None and bool(flip[b]))
+            flipped = flip is not None and bool(flip[b])
+            trip, K = maybe_flip(trip, self.K[s], flipped)
             imgs.append(trip)
             Ks.append(K)
-        return {"images": torch.stack(imgs), "K": torch.stack(Ks)}
+            if self.light is not None:
+                lights.append(self.light[s].flip(-1) if flipped else self.light[s])
+        out = {"images": torch.stack(imgs), "K": torch.stack(Ks)}
+        if self.light is not None:
+            out["light"] = torch.stack(lights)
+        return out
 
 
 def maybe_flip(trip: torch.Tensor, K: torch.Tensor, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:

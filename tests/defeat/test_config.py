@@ -80,3 +80,8 @@ def test_known_warp_chances_must_lie_in_the_unit_interval(key):
     assert validate({"loss": {key: 0.5}})["loss"][key] == 0.5
     with pytest.raises(ConfigError, match=rf"'loss\.{key}' is a chance in \[0, 1\]"):
         validate({"loss": {key: 1.5}})
+
+
+def test_camera_light_needs_sequences_not_a_split():
+    with pytest.raises(ConfigError, match="data.camera_light"):
+        validate({"data": {"sequences": [], "split": "splits/eigen_zhou/train_files.txt", "camera_light": True}})

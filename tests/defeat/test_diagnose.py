@@ -147,6 +147,33 @@ def test_depth_scores_clip_like_the_bench():
     assert depth_scores(pred, gt)[1] == pytest.approx(want, rel=1e-12)
 
 
+def test_depth_by_range_against_a_pixel_loop():
+    """Band sums against a loop over pixels in float64 (its own median scaling and clipping), and the bands
+    together give the frame's abs_rel."""
+    from defeat.diagnose import DEPTH_BANDS, _by_range, depth_range_sums, depth_scores
+
+    g = np.random.default_rng(3)
+    gt = g.uniform(0.5, 95.0, size=(9, 13))
+    gt[0, :4] = 0.0                                           # no depth: left out
+    pred = gt * g.lognormal(0.0, 0.4, size=gt.shape) * 0.02
+    pred[1, 1] = np.nan                                       # non-finite: left out
+    n, rel = depth_range_sums(pred, gt)
+    keep = [(float(a), float(b)) for a, b in zip(gt.ravel(), pred.ravel()) if 1e-3 < a < 80.0 and np.isfinite(b)]
+    scale = np.median([a for a, _ in keep]) / np.median([b for _, b in keep])
+    want_n, want_rel = np.zeros(len(DEPTH_BANDS) - 1), np.zeros(len(DEPTH_BANDS) - 1)
+    for a, b in keep:
+        q = min(max(b * scale, 1e-3), 80.0)
+        i = max(j for j in range(len(DEPTH_BANDS) - 1) if DEPTH_BANDS[j] <= a)
+        want_n[i] += 1
+        want_rel[i] += abs(q - a) / a
+    np.testing.assert_array_equal(n, want_n)
+    np.testing.assert_allclose(rel, want_rel, rtol=1e-12)
+    assert rel.sum() / n.sum() == pytest.approx(depth_scores(pred, gt)[1], rel=1e-12)
+    out = _by_range([pred, pred], [gt, gt])
+    assert out["share"] == pytest.approx((want_n / want_n.sum()).tolist())
+    assert out["abs_rel"] == pytest.approx((want_rel / want_n).tolist())
+
+
 def test_no_feat_checkpoint_scores_depth_and_pose(world, checkpoint, tmp_path, capsys):
     """The ablation has no FeatNet: depth and pose only, the same figures as the full model's networks give."""
     cfg = validate({**CFG, "model": {**CFG["model"], "use_features": False}})

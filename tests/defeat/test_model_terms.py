@@ -51,6 +51,24 @@ def test_depth_falloff_views_use_the_detached_predicted_depth():
     assert not torch.equal(plain, lit)
 
 
+def test_camera_light_divides_the_frames_the_losses_compare_not_the_network_inputs():
+    """data.camera_light: the photometric terms see the frames divided by the light; ones change nothing, and the
+    networks' inputs (hence DispNet's output) are the frames as they are."""
+    images, K = _batch()
+    m = _model()
+    m.eval()  # batch norm in inference mode: the same inputs give the same outputs
+    gen = lambda: torch.Generator().manual_seed(1)
+    plain = m(images, K, generator=gen())
+    ones = m(images, K, generator=gen(), light=torch.ones(2, 1, 64, 96))
+    assert torch.equal(plain["photo"], ones["photo"])
+    light = torch.ones(2, 1, 64, 96)
+    light[..., 40:, :] = 3.0
+    lit = m(images, K, generator=gen(), light=light)
+    by_hand = m(images / light[:, None], K, images, generator=gen())   # losses on the divided frames
+    assert not torch.equal(lit["photo"], plain["photo"])
+    assert torch.equal(lit["photo"], by_hand["photo"]) and torch.equal(lit["loss"], by_hand["loss"])
+
+
 def test_paper_objective_has_no_known_warp_term():
     images, K = _batch()
     out = _model()(images, K, generator=torch.Generator().manual_seed(1))

@@ -2,7 +2,7 @@ import numpy as np
 import torch
 
 from defeat.data.sequence import Sequence, scale_intrinsics
-from defeat.data.triplets import TripletSet, batch_indices, color_jitter, step_generator
+from defeat.data.triplets import TripletSet, batch_indices, camera_light, color_jitter, step_generator
 
 
 def _seq(tmp_path, n=7, hw=(64, 96)):
@@ -31,6 +31,44 @@ def test_flip_moves_principal_point(tmp_path):
     ts = TripletSet([_seq(tmp_path)], (32, 48))
     b = ts.batch([0], flip=torch.tensor([True]))
     assert torch.isclose(b["K"][0, 0, 2], torch.tensor(47 - 23.5))
+
+
+def test_camera_light_is_the_runs_median_light_over_its_median_floored_at_one():
+    """Against a per-pixel loop in float64 (lower median over the frames, then the image's median, floor 1)."""
+    g = torch.Generator().manual_seed(0)
+    N, h, w = 5, 6, 9
+    frames = torch.rand(N, 3, h, w, generator=g)
+    frames[:, :, 4:] += 0.5                        # the lit road ahead: brighter low in every frame
+    got = camera_light(frames, sigma=0).numpy()
+    grey = frames.double().mean(dim=1).numpy()
+    med = np.empty((h, w))
+    for y in range(h):
+        for x in range(w):
+            med[y, x] = sorted(grey[:, y, x])[(N - 1) // 2]
+    want = np.maximum(med / np.median(med), 1.0)
+    assert got.shape == (1, h, w)
+    np.testing.assert_allclose(got[0], want, rtol=1e-5)
+    assert got[0, 4:].min() >= 1.0 and got[0, 4:].mean() > got[0, :4].mean()
+    # blurred: still >= 1, no texture of one frame copied in, and the same for a frame order reversed
+    blurred = camera_light(frames)
+    assert blurred.min() >= 1.0 and torch.allclose(blurred, camera_light(frames.flip(0)))
+
+
+def test_light_only_for_night_runs_and_flipped_with_the_frames(tmp_path):
+    day, night = _seq(tmp_path), _seq(tmp_path)
+    frames = [np.full((64, 96, 3), 0.1, np.float32) for _ in range(7)]
+    for f in frames:
+        f[40:, 60:] = 0.8                          # a light low and to the right, in every frame
+    night.image_loader = lambda p: frames[night.image_paths.index(p)]
+    night.condition = "night"
+    ts = TripletSet([day, night], (32, 48), light=True)
+    assert "light" not in TripletSet([day], (32, 48)).batch([0])
+    b = ts.batch([0, 5, 5], flip=torch.tensor([False, False, True]))
+    assert b["light"].shape == (3, 1, 32, 48)
+    assert torch.equal(b["light"][0], torch.ones(1, 32, 48))          # a day run: no light of its own
+    lit = b["light"][1, 0]
+    assert lit[28, 44] > 1.5 and lit[4, 4] == 1.0
+    assert torch.equal(b["light"][2], b["light"][1].flip(-1))         # mirrored with its frames
 
 
 def test_batch_indices_are_epochs_of_permutations():
