@@ -16,6 +16,11 @@ data:
   # from the start that bootstrap barely moves (docs/experiments.md).
   warmup_sequences: [synthetic_day_town2, synthetic_day_town3, synthetic_day_town4]
   warmup_steps: 2000
+  # From step 9200 of the committed run: the losses of the night towns compare frames divided by the light that
+  # moves with the camera (each run's per-pixel median brightness). The lit road ahead stays put in the image, and
+  # without this the photometric loss matched it with no motion, i.e. at infinite depth (docs/experiments.md,
+  # "The light that moves with the camera").
+  camera_light: true
 model:
   num_layers: 18
   width: 16
