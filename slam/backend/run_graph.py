@@ -55,7 +55,7 @@ class RunGraph:
         """``T_world_cam`` of a live frame in the reference's world, from a verified retrieval, or None."""
         if self.ref_session is None:
             return None
-        hit = self._closures(kf, self.ref_session, exclude=0)
+        hit = self._closures(kf, self.ref_session, exclude=0, first=True)
         if not hit:
             return None
         cand_id, T_cand_query = hit[0][:2]
@@ -101,7 +101,9 @@ class RunGraph:
             self.cross.append(CrossClosure(k, c, T, self._closure_sigmas(c, n_in), n_in))
         return len(found)
 
-    def _closures(self, kf: Keyframe, session: Optional[str], exclude: int) -> list[tuple]:
+    def _closures(self, kf: Keyframe, session: Optional[str], exclude: int, first: bool = False) -> list[tuple]:
+        """Verified candidates in retrieval order; ``first``: stop at the first one (each verification is
+        seeded on its own, so the first hit is the same either way, without the PnP of the rest)."""
         p = self.cfg["place"]
         out = []  # the query computes and caches kf's global descriptor (place.keyframe_descriptor)
         found = self.db.query(kf, exclude_recent=exclude, top_k=p["top_k"], session=session, min_score=p["min_score"])
@@ -117,6 +119,8 @@ class RunGraph:
                       "rejected" if res is None else f"{res[1]} inliers")
             if res is not None:
                 out.append((cand_id, res.T_cand_query, res.n_inliers, score, res.scale))
+                if first:
+                    break
         return out
 
     def add_keyframe(self, kf: Keyframe, soft_anchor: bool) -> None:
@@ -161,7 +165,7 @@ class RunGraph:
         if not p["enabled"]:
             self._add_place(kf)
             return
-        live = self._closures(kf, kf.session, exclude=p["exclude_recent"])
+        live = self._closures(kf, kf.session, exclude=p["exclude_recent"], first=True)
         cross = self._closures(kf, self.ref_session, exclude=0) if self.ref_session is not None else []
         cross = sorted(cross, key=lambda h: -h[2])  # retrieved and guided alike: the best-supported one
         for hits, kind in ((live[:1], "loop"), (cross[:1], "cross_session")):

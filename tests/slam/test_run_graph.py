@@ -58,3 +58,25 @@ def test_without_the_merge_the_closure_goes_into_the_graph():
     # the reference is fixed and the live keyframe only softly anchored: the closure moves it
     dt, dr = _pose_error(est[0], T_world_query)
     assert dt < 0.05 and dr < 0.5
+
+
+def test_loop_search_stops_at_the_first_verified_candidate():
+    """Two copies of the same place in the run: the loop goes to the better-ranked one, verified alone."""
+    query, cand, T_q_c = _two_view(seed=3)
+    g = RunGraph(load_config(), K)
+    for kf_id in (0, 1):
+        kf = _two_view(seed=3)[1]
+        kf.kf_id, kf.session, kf.T_world_cam = kf_id, query.session, np.eye(4)
+        g.add_keyframe(kf, soft_anchor=False)
+        g._add_place(kf)
+    query.kf_id, query.T_world_cam = 50, np.eye(4)
+    g.add_keyframe(query, soft_anchor=False)
+    every = g._closures(query, query.session, exclude=15)
+    assert [h[0] for h in every] == [0, 1]  # both verify; equal scores keep the database's order
+    calls = []
+    verify = g._verify
+    g._verify = lambda *a, **k: calls.append(a[1].kf_id) or verify(*a, **k)
+    g.detect_closures(query)
+    assert calls == [0] and g.graph.n_loops == 1
+    dt, dr = _pose_error(every[0][1], np.linalg.inv(T_q_c))  # keyframe 0 at the origin: T_cand_query is the pose
+    assert dt < 1e-2 and dr < 0.05
