@@ -131,6 +131,8 @@ BOUNDS: dict[str, Check] = {
     "place.min_inliers": COUNT,
     "place.min_inlier_ratio": FRACTION,
     "place.ratio": RATIO,
+    "place.cross_min_inliers": COUNT,
+    "place.cross_min_inlier_ratio": FRACTION,
     "place.guided": COUNT0,
     "place.guided_window": COUNT0,
     "place.guided_min_inliers": COUNT,

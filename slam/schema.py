@@ -211,6 +211,11 @@ class PlaceConfig:
     ratio: float = 1.0             # mutual nearest neighbours only: day/night descriptors rarely pass Lowe's test
     guided: int = 4                # --reference: also verify the reference keyframes up to this many past the last match ...
     guided_window: int = 10        # ... while that match is at most this many live keyframes old (0 / 0: retrieval only)
+    # Closures to the reference session (--reference; relocalisation too), retrieved by appearance: their own
+    # gates, because between conditions the false matches of other places are fewer than within one
+    # (docs/experiments.md, "Gates for closures between sessions"). The defaults are the loop's.
+    cross_min_inliers: int = 25
+    cross_min_inlier_ratio: float = 0.3
     guided_min_inliers: int = 60   # those need this many inliers and this ratio: set just above what night/day
     guided_min_inlier_ratio: float = 0.18  # pairs of different places reached (docs/experiments.md)
     max_error_px: float = 6.0      # PnP inlier threshold at working size: 3 px of the 96x320 place-descriptor map

@@ -72,12 +72,12 @@ class RunGraph:
                                                                     int(p["guided"]), int(p["guided_window"]))]
 
     def _verify(self, kf: Keyframe, cand: Keyframe, guided: bool) -> Optional[tuple[np.ndarray, int]]:
-        """:func:`place.verify_candidate`; candidates proposed by the sequence, not by appearance,
-        must clear the stricter ``place.guided_*`` thresholds."""
+        """:func:`place.verify_candidate`; candidates proposed by the sequence, not by appearance, must clear
+        the stricter ``place.guided_*`` thresholds, retrieved ones of another session ``place.cross_*``."""
         p = self.cfg["place"]
+        gate = "guided_" if guided else "cross_" if cand.session != kf.session else ""
         return pl.verify_candidate(kf, cand, match, ratio=p["ratio"], max_error_px=p["max_error_px"],
-                                   min_inliers=p["guided_min_inliers" if guided else "min_inliers"],
-                                   min_inlier_ratio=p["guided_min_inlier_ratio" if guided else "min_inlier_ratio"],
+                                   min_inliers=p[gate + "min_inliers"], min_inlier_ratio=p[gate + "min_inlier_ratio"],
                                    seed=int(self.cfg["seed"]))
 
     def _closure_sigmas(self, cand_id: int, n_inliers: int) -> np.ndarray:

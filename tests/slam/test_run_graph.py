@@ -80,3 +80,19 @@ def test_loop_search_stops_at_the_first_verified_candidate():
     assert calls == [0] and g.graph.n_loops == 1
     dt, dr = _pose_error(every[0][1], np.linalg.inv(T_q_c))  # keyframe 0 at the origin: T_cand_query is the pose
     assert dt < 1e-2 and dr < 0.05
+
+
+def test_closures_to_the_reference_have_their_own_gate():
+    """place.cross_*: a retrieved candidate of the reference session clears those gates, not the loop's."""
+    query, cand, _ = _two_view(seed=3)
+    cand.kf_id, cand.session, cand.T_world_cam = REFERENCE_ID_OFFSET, "day", np.eye(4)
+    query.kf_id, query.session = 0, "night"
+    n_in = RunGraph(load_config(), K, reference=[cand])._verify(query, cand, guided=False).n_inliers
+    cross = RunGraph(load_config(overrides=[f"place.cross_min_inliers={n_in + 1}"]), K, reference=[cand])
+    assert cross._verify(query, cand, guided=False) is None and cross.relocalise(query) is None
+    loop = RunGraph(load_config(overrides=[f"place.min_inliers={n_in + 1}", "place.cross_min_inliers=1"]), K,
+                    reference=[cand])
+    assert loop.relocalise(query) is not None  # the loop's own gate does not apply between sessions
+    same = _two_view(seed=3)[1]  # the same place within the live session: the loop's gate
+    same.kf_id, same.session = 1, "night"
+    assert loop._verify(query, same, guided=False) is None
