@@ -27,3 +27,28 @@ def test_cross_domain_model_is_the_demo_model_with_a_fine_tuned_featnet():
 
 def test_the_default_checkpoint_is_the_cross_domain_model():
     assert default_checkpoint() == ASSETS / "demo_xdomain.pt"
+
+
+STATES = sorted((ASSETS.parents[1] / "train_state").glob("*.pt"))
+
+
+def test_the_committed_training_states_unpack_into_their_models(tmp_path):
+    """Each state in train_state/ (the runs the next session resumes) unpacks into a run folder whose last.pt
+    loads weights-only into the model its config describes, with finite weights and its training log."""
+    import json
+
+    from defeat.checkpoint import load_checkpoint, load_model_state
+    from defeat.model import DeFeatModel
+    from defeat.train_state import unpack
+
+    assert STATES, "train_state/ holds no state"
+    for state in STATES:
+        run = tmp_path / state.stem
+        restored = unpack(state, run)
+        assert restored["restored"] and restored["step"] > 0, state.name
+        ck = load_checkpoint(run / "checkpoints" / "last.pt")
+        model = DeFeatModel(ck["config"])
+        load_model_state(model, ck["model"], state)
+        assert all(torch.isfinite(v).all() for v in model.state_dict().values() if v.is_floating_point()), state.name
+        steps = [json.loads(line).get("step", 0) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        assert steps and max(steps) <= ck["step"], state.name
