@@ -34,10 +34,11 @@ STATES = sorted((ASSETS.parents[1] / "train_state").glob("*.pt"))
 
 def test_the_committed_training_states_unpack_into_their_models(tmp_path):
     """Each state in train_state/ (the runs the next session resumes) unpacks into a run folder whose last.pt
-    loads weights-only into the model its config describes, with finite weights and its training log."""
+    is resumable and loads weights-only (finite weights: load_checkpoint refuses others) into the model its
+    config describes, with its training log."""
     import json
 
-    from defeat.checkpoint import load_checkpoint, load_model_state
+    from defeat.checkpoint import load_checkpoint, load_model_state, require_resumable
     from defeat.model import DeFeatModel
     from defeat.train_state import unpack
 
@@ -47,8 +48,7 @@ def test_the_committed_training_states_unpack_into_their_models(tmp_path):
         restored = unpack(state, run)
         assert restored["restored"] and restored["step"] > 0, state.name
         ck = load_checkpoint(run / "checkpoints" / "last.pt")
-        model = DeFeatModel(ck["config"])
-        load_model_state(model, ck["model"], state)
-        assert all(torch.isfinite(v).all() for v in model.state_dict().values() if v.is_floating_point()), state.name
+        require_resumable(ck, state)
+        load_model_state(DeFeatModel(ck["config"]), ck["model"], state)
         steps = [json.loads(line).get("step", 0) for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert steps and max(steps) <= ck["step"], state.name
