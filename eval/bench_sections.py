@@ -42,7 +42,7 @@ class BenchConfig:
     feature_negatives: int = 20
     diag_frames: int = 40                 # defeat.diagnose: evenly spaced frames t (each with t+1) per condition
     diag_size: tuple[int, ...] = ()       # its network size; (): the checkpoint's trained size
-    pair_frontends: str = "defeat,sift,orb"  # slam.pair_check front ends on the RobotCar day/night pairs
+    pair_frontends: str = "defeat,sift,orb,xfeat"  # slam.pair_check front ends on the RobotCar day/night pairs
     profile_repeats: int = 5
     profile_warmup: int = 2
     profile_batch: int = 8                # frames per network call, as slam.run's frontend.chunk

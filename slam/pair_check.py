@@ -1,6 +1,6 @@
 """Same place or another? Geometrically consistent matches of real day/night RobotCar pairs.
 
-    python -m slam.pair_check [--checkpoint C] --pairs-dir DIR [--frontend defeat|orb|sift]
+    python -m slam.pair_check [--checkpoint C] --pairs-dir DIR [--frontend defeat|orb|sift|xfeat]
                               [--config YAML] [--set KEY=VALUE ...] [--threshold PX] [--out FILE.json]
 
 DIR holds ``anchor_i.png`` (day), ``positive_i.png`` (night, the same place) and ``negative_i.png``
@@ -39,6 +39,7 @@ from .frontend.build import build_source, default_checkpoint, load_predictor
 from .frontend.classical import FeatureSource
 from .frontend.matching import match
 from .pipeline import _load_chunk, _u8, working_size
+from .schema import FRONTEND_KINDS
 from .types import FrameFeatures, Keyframe
 
 ROLES = ("anchor", "positive", "negative")
@@ -152,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs-dir", required=True, help="folder of anchor_i / positive_i / negative_i PNGs")
     p.add_argument("--checkpoint", default=None,
                    help="DeFeat checkpoint (default defeat/assets/demo_xdomain.pt, else demo.pt)")
-    p.add_argument("--frontend", choices=["defeat", "orb", "sift"], default="defeat")
+    p.add_argument("--frontend", choices=list(FRONTEND_KINDS), default="defeat")
     p.add_argument("--config", default=None, help="YAML preset over the defaults of slam.schema (configs/slam/*.yaml; python -m slam.config prints the resolved config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a SLAM config value, e.g. --set frontend.net_size=[512,512] (repeatable)")
