@@ -35,11 +35,10 @@ from defeat.data.errors import DatasetError
 from defeat.data.sequence import Sequence
 
 from .config import load_config
-from .frontend.build import build_source, default_checkpoint, load_predictor
+from .frontend.build import FRONTENDS, build_source, default_checkpoint, load_predictor
 from .frontend.classical import FeatureSource
 from .frontend.matching import match
 from .pipeline import _load_chunk, _u8, working_size
-from .schema import FRONTEND_KINDS
 from .types import FrameFeatures, Keyframe
 
 ROLES = ("anchor", "positive", "negative")
@@ -153,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pairs-dir", required=True, help="folder of anchor_i / positive_i / negative_i PNGs")
     p.add_argument("--checkpoint", default=None,
                    help="DeFeat checkpoint (default defeat/assets/demo_xdomain.pt, else demo.pt)")
-    p.add_argument("--frontend", choices=list(FRONTEND_KINDS), default="defeat")
+    p.add_argument("--frontend", choices=list(FRONTENDS), default="defeat")
     p.add_argument("--config", default=None, help="YAML preset over the defaults of slam.schema (configs/slam/*.yaml; python -m slam.config prints the resolved config)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a SLAM config value, e.g. --set frontend.net_size=[512,512] (repeatable)")
