@@ -89,6 +89,10 @@ class LossConfig:
     # Video positives also get the *same pixel* of the support frame as a negative where the implied flow
     # is at least local_radius[0] px: the one place a code of pixel position puts the match (not the paper's).
     same_pixel_negative: bool = False
+    # Per positive (video and known-warp), this many more negatives in another frame of the batch within the
+    # local radius of the anchor's own pixel: a code of position or of a road scene's usual layout matches
+    # there (defeat.losses.contrastive.other_image_negatives); self-supervised, 0: off (the paper's objective).
+    other_image_negatives: int = 0
     # Known-warp positives (defeat.losses.known_warp): contrastive loss between each target frame
     # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
     known_warp_weight: float = 0.0

@@ -35,6 +35,9 @@ def loss_config(cfg: dict) -> LossConfig:
                       min_depth=cfg["model"]["min_depth"], max_depth=cfg["model"]["max_depth"])
 
 
+VIEW_STREAM = 17  # offsets the known-warp views' generator from the step's (DeFeatModel.warped_views)
+
+
 class DeFeatModel(nn.Module):
     """DispNet, PoseNet and (optionally) FeatNet trained together."""
 
@@ -111,7 +114,7 @@ class DeFeatModel(nn.Module):
         if known:
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,
-                lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill).loss
+                lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill, lc.other_image_negatives).loss
             out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)
@@ -122,8 +125,11 @@ class DeFeatModel(nn.Module):
                      depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Random known warps (B, 2, 3) of (B, 3, h, w) frames and the night-style warped views; with their
         depth (B, 1, h, w) the views' light also falls with distance (``loss.known_warp_depth_falloff``)."""
-        g = generator if generator is not None and generator.device.type == "cpu" else \
-            torch.Generator().manual_seed(int(torch.randint(2**62, (1,))))
+        # The views draw from a generator of their own, seeded from the step's without drawing from it, so that
+        # the objective's draws (the automask's tie-breaks) are the same with FeatNet as without: until L_F's
+        # warm-up ends the full run's depth and pose are then exactly those of the no-feat ablation.
+        seed = generator.initial_seed() if generator is not None else int(torch.randint(2**62, (1,)))
+        g = torch.Generator().manual_seed((seed * 31 + VIEW_STREAM) % (2**63 - 1))
         B, _, h, w = images.shape
         lc = self.loss_cfg
         M = random_similarity(B, h, w, g, WarpRange(max_shift=lc.known_warp_max_shift))

@@ -63,6 +63,11 @@ loss:
   # order of materials, and night does not; across day and night the descriptors gained more from this than from
   # any other change, within a condition they lost a little (docs/experiments.md, "Night relit per material").
   known_warp_materials: 0.5
+  # Per positive, 15 more negatives in another frame of the batch near the anchor's own pixel: the images of a
+  # batch are different places, and a descriptor that codes where a pixel lies in the frame (or in a road scene's
+  # usual layout) matches there. Without them the positional share rose again from the first steps even with the
+  # local branch (docs/experiments.md, "Negatives in another image"). Not the official code's.
+  other_image_negatives: 15
   compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
 train:
   batch_size: 4

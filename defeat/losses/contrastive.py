@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from ..geometry import bilinear_sample
+from .mining import mine_negatives
 
 
 @dataclass
@@ -60,7 +61,8 @@ def _features_at(feats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
 def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: torch.Tensor,
                           tgt_pix: torch.Tensor, pos_valid: torch.Tensor, neg_pix: torch.Tensor,
                           neg_valid: torch.Tensor, margin: float = 0.5,
-                          positive_margin: float = 0.0) -> ContrastiveTerms:
+                          positive_margin: float = 0.0,
+                          other: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> ContrastiveTerms:
     """Positive term ``max(0, d - m_p)^2 / 2`` and negative term ``max(0, m - d)^2 / 2``, ``d = ||f1 - f2||``.
 
     With ``m_p = 0`` (the paper's eq. 7) the positive term is ``d^2 / 2``.
@@ -77,6 +79,9 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
         margin: m.
         positive_margin: m_p; positives closer than this pull no further (a double-margin contrastive loss:
             the constant pull of eq. 7 on every positive favours smooth descriptors).
+        other: optional negatives from other maps, ``(f_other (B, n, H'', W''), other_pix (B, P, M, 2),
+            other_valid (B, P, M))``, paired with ``p1`` of the same row and pooled with the mined ones
+            (:func:`other_image_negatives`).
     Returns:
         :class:`ContrastiveTerms` (sums are over valid pairs; counts as float tensors).
     """
@@ -94,8 +99,45 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
     else:
         # 0.5 d^2 straight from the squared norm: no sqrt, so no infinite gradient at d = 0.
         pos_terms = 0.5 * d2_pos
-    d_neg = ((f1 - fn) ** 2).sum(dim=-1).clamp(min=1e-12).sqrt()
-    neg_terms = 0.5 * (margin - d_neg).clamp(min=0.0) ** 2
+    neg_sum, n_neg = _negative_sums(f1, fn, neg_w, margin)
+    if other is not None:
+        f_other, other_pix, other_valid = other
+        o_sum, o_n = _negative_sums(f1, _features_at(f_other, other_pix),
+                                    (other_valid & pos_valid[:, :, None]).to(f1.dtype), margin)
+        neg_sum, n_neg = neg_sum + o_sum, n_neg + o_n
+    return ContrastiveTerms(pos_sum=(pos_terms * pos_w).sum(), neg_sum=neg_sum, n_pos=pos_w.sum(), n_neg=n_neg)
 
-    return ContrastiveTerms(pos_sum=(pos_terms * pos_w).sum(), neg_sum=(neg_terms * neg_w).sum(),
-                            n_pos=pos_w.sum(), n_neg=neg_w.sum())
+
+def _negative_sums(f1: torch.Tensor, fn: torch.Tensor, weight: torch.Tensor, margin: float
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sum of ``max(0, m - d)^2 / 2`` over (B, P, N) weighted pairs of (B, P, 1, n) anchors and (B, P, N, n)
+    negatives, and the pairs' count."""
+    d_neg = ((f1 - fn) ** 2).sum(dim=-1).clamp(min=1e-12).sqrt()
+    return (0.5 * (margin - d_neg).clamp(min=0.0) ** 2 * weight).sum(), weight.sum()
+
+
+def other_image_negatives(f_src: torch.Tensor, src_pix: torch.Tensor, n: int, radius: float,
+                          generator: torch.Generator | None
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Negatives for anchors ``p1`` in another image of the batch (the one before, cyclically), within
+    ``radius`` px of ``p1`` itself.
+
+    Why: the images of a batch show different places, and a descriptor that codes where a pixel lies in
+    the frame, or in the usual layout of a road scene (sky above, road below), matches there just as well
+    as at the true match; the other frames' pixels at the same place in the image are where such a code
+    fails, and nothing in the video or known-warp pairs asks for that. Self-supervised: no ground truth is
+    read, only the assumption that two samples of a batch are different places.
+
+    Args:
+        f_src: (B, n, H, W) features of the anchors' frames.
+        src_pix: (B, P, 2) integer anchors ``p1``.
+        n: negatives per anchor (0: none).
+    Returns:
+        ``other`` for :func:`pixelwise_contrastive` (the features rolled by one sample, the negatives'
+        (B, P, n, 2) integer pixels and validity), or None when ``n`` is 0 or the batch holds one image.
+    """
+    B, _, H, W = f_src.shape
+    if n <= 0 or B < 2:
+        return None
+    pix, valid = mine_negatives(src_pix.float(), H, W, n, "local", generator, (0.0, float(radius)))
+    return f_src.roll(1, dims=0), pix, valid

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import pixel_grid, pixels_to_grid
-from .contrastive import ContrastiveTerms, pixelwise_contrastive
+from .contrastive import ContrastiveTerms, other_image_negatives, pixelwise_contrastive
 from .mining import mine_negatives, sample_positives
 
 
@@ -99,7 +99,8 @@ def shows_frame(M: torch.Tensor, pix: torch.Tensor, H: int, W: int) -> torch.Ten
 def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.Tensor, max_positives: int,
                            n_negatives: int, margin: float, mining: str, local_radius: tuple[float, float],
                            global_min_dist: float, generator: torch.Generator | None,
-                           positive_margin: float = 0.0, fill: str = "zeros") -> ContrastiveTerms:
+                           positive_margin: float = 0.0, fill: str = "zeros",
+                           other_negatives: int = 0) -> ContrastiveTerms:
     """Eq. 7-8 between features of frames and of their warped views.
 
     Args:
@@ -109,6 +110,8 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
         max_positives: positives drawn per image among the source pixels that land inside the view.
         fill: how the views were filled outside the frame (:func:`warp_image`); with "reflection" the
             negatives that fall on the mirrored margin are left out (it may show the match itself, mirrored).
+        other_negatives: per positive, this many more negatives in another frame of the batch near the
+            source pixel (:func:`defeat.losses.contrastive.other_image_negatives`, within the local radius).
     Returns:
         the positive and negative sums and counts.
     """
@@ -122,5 +125,6 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
     neg_pix, neg_valid = mine_negatives(tgt_pix, H, W, n_negatives, mining, generator, local_radius, global_min_dist)
     if fill != "zeros":
         neg_valid = neg_valid & shows_frame(M, neg_pix, H, W)
+    other = other_image_negatives(f_src, src_pix, other_negatives, local_radius[1], generator)
     return pixelwise_contrastive(f_src, f_warp, src_pix, tgt_pix, pos_valid, neg_pix, neg_valid, margin,
-                                 positive_margin)
+                                 positive_margin, other)

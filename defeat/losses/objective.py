@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from ..config import LossConfig as LossOptions
 from ..config import ModelConfig
 from ..geometry import bilinear_sample, correspondence_map, disp_to_depth, pixel_grid
-from .contrastive import pixelwise_contrastive
+from .contrastive import other_image_negatives, pixelwise_contrastive
 from .masking import automask, min_reprojection
 from .mining import mine_negatives, sample_positives
 from .photometric import warp_error
@@ -141,8 +141,9 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
                                             cfg.local_radius, cfg.global_min_dist)
         if cfg.same_pixel_negative:
             neg_pix, neg_valid = _with_same_pixel(neg_pix, neg_valid, src_pix, tgt_pix, cfg.local_radius[0])
+        other = other_image_negatives(f_t, src_pix, cfg.other_image_negatives, cfg.local_radius[1], generator)
         t = pixelwise_contrastive(f_t, feats[k], src_pix, tgt_pix, pos_valid, neg_pix, neg_valid,
-                                  cfg.margin, cfg.positive_margin)
+                                  cfg.margin, cfg.positive_margin, other)
         sums = sums + torch.stack([t.pos_sum, t.neg_sum, t.n_pos, t.n_neg])
     return sums[0] / sums[2].clamp(min=1) + sums[1] / sums[3].clamp(min=1)
 

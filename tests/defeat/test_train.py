@@ -396,3 +396,16 @@ def test_restarted_moments_ramp_the_learning_rate_and_resume_exactly(tmp_path, d
     c = _state(plain / "checkpoints" / "last.pt")
     s3 = _state(runs["straight"] / "checkpoints" / "step_0000004.pt")
     assert any(not torch.equal(c["model"][k], s3["model"][k]) for k in c["model"] if c["model"][k].is_floating_point())
+
+
+def test_full_run_shares_depth_and_pose_with_the_no_feat_run_until_feature_warp_starts(tmp_path, data_root):
+    """Common random numbers for the ablation: before loss.feat_warp_warmup nothing of FeatNet reaches DispNet or
+    PoseNet, and its terms draw nothing the photometric terms use, so both runs hold the same depth and pose."""
+    kw = ["loss.feat_warp_warmup=10", "loss.known_warp_weight=2.0", "loss.other_image_negatives=3"]
+    full, nofeat = tmp_path / "full", tmp_path / "nofeat"
+    assert main(_args(full, data_root, 3, *kw)) == 0
+    assert main(_args(nofeat, data_root, 3, *kw, "model.use_features=false")) == 0
+    a, b = (_state(r / "checkpoints" / "last.pt")["model"] for r in (full, nofeat))
+    shared = [k for k in b if k.startswith(("nets.disp.", "nets.pose."))]
+    assert shared and all(torch.equal(a[k], b[k]) for k in shared)
+    assert any(k.startswith("nets.feat.") for k in a)

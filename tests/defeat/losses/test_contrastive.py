@@ -136,3 +136,88 @@ def test_integer_coordinates_out_of_map_are_rejected():
     with pytest.raises(ValueError):
         pixelwise_contrastive(F1, F2, src, tgt, torch.ones(1, 6, dtype=torch.bool), bad,
                               torch.ones(1, 6, 3, dtype=torch.bool))
+
+
+def _other_case(seed=5, B=3, H=6, W=7, n=3, P=5):
+    g = torch.Generator().manual_seed(seed)
+    unit = lambda: torch.nn.functional.normalize(torch.randn(B, n, H, W, generator=g, dtype=torch.float64), dim=1)
+    F1, F2 = unit(), unit() * 0.4
+    src = torch.stack([torch.randint(0, W, (B, P), generator=g), torch.randint(0, H, (B, P), generator=g)], -1)
+    tgt = torch.stack([torch.randint(0, W, (B, P), generator=g), torch.randint(0, H, (B, P), generator=g)], -1)
+    neg = torch.stack([torch.randint(0, W, (B, P, 2), generator=g), torch.randint(0, H, (B, P, 2), generator=g)], -1)
+    return F1, F2, src, tgt, neg, g
+
+
+def test_other_image_negatives_lie_near_the_anchor_in_the_previous_image():
+    from defeat.losses.contrastive import other_image_negatives
+    F1, _, src, *_, g = _other_case()
+    f_other, pix, ok = other_image_negatives(F1, src, 6, 2.5, g)
+    assert torch.equal(f_other[1], F1[0]) and torch.equal(f_other[0], F1[2])
+    assert pix.shape == (3, 5, 6, 2) and ok.all()
+    d = (pix.double() - src[:, :, None].double()).norm(dim=-1)
+    assert float(d.max()) <= 2.5 and bool((pix[..., 0] < 7).all() & (pix[..., 1] < 6).all() & (pix >= 0).all())
+    assert other_image_negatives(F1, src, 0, 2.5, g) is None
+    assert other_image_negatives(F1[:1], src[:1], 6, 2.5, g) is None   # one image: no other place to take them from
+
+
+def test_other_image_negatives_pool_with_the_mined_ones_as_a_per_pair_loop_does():
+    from defeat.losses.contrastive import other_image_negatives
+    F1, F2, src, tgt, neg, g = _other_case()
+    m = 1.1
+    pv = torch.tensor([[True] * 5, [True, False, True, True, True], [True] * 5])
+    nv = torch.ones(3, 5, 2, dtype=torch.bool)
+    f_other, opix, ok = other_image_negatives(F1, src, 4, 3.0, g)
+    ok = ok.clone()
+    ok[2, 3, 1] = False
+    t = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m, other=(f_other, opix, ok))
+    neg_sum, n_neg = 0.0, 0
+    for b in range(3):
+        for p in range(5):
+            if not pv[b, p]:
+                continue
+            a = F1[b, :, src[b, p, 1], src[b, p, 0]].numpy()
+            for j in range(2):   # mined negatives in the support frame of the same sample
+                d = np.linalg.norm(a - F2[b, :, neg[b, p, j, 1], neg[b, p, j, 0]].numpy())
+                neg_sum, n_neg = neg_sum + 0.5 * max(0.0, m - d) ** 2, n_neg + 1
+            for j in range(4):   # other-image negatives in the previous sample's anchor frame
+                if ok[b, p, j]:
+                    d = np.linalg.norm(a - F1[(b - 1) % 3, :, opix[b, p, j, 1], opix[b, p, j, 0]].numpy())
+                    neg_sum, n_neg = neg_sum + 0.5 * max(0.0, m - d) ** 2, n_neg + 1
+    assert t.n_neg.item() == n_neg and t.neg_sum.item() == pytest.approx(neg_sum, abs=1e-12)
+    plain = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m)
+    assert t.pos_sum.item() == plain.pos_sum.item() and t.n_pos.item() == plain.n_pos.item()
+
+
+def test_other_image_negatives_gradients():
+    from defeat.losses.contrastive import other_image_negatives
+    F1, F2, src, tgt, neg, g = _other_case(seed=6, B=2, H=4, W=5, n=2, P=3)
+    pv = torch.ones(2, 3, dtype=torch.bool)
+    nv = torch.ones(2, 3, 2, dtype=torch.bool)
+    _, opix, ok = other_image_negatives(F1, src, 3, 2.0, g)
+    F1.requires_grad_()
+    F2.requires_grad_()
+    fn = lambda a, b: pixelwise_contrastive(a, b, src, tgt, pv, neg, nv, margin=2.0,
+                                            other=(a.roll(1, dims=0), opix, ok)).loss
+    assert torch.autograd.gradcheck(fn, (F1, F2))
+
+
+def test_other_image_negatives_punish_a_code_of_position_not_one_of_appearance():
+    """A descriptor that is the same function of pixel position in every image matches the other image at the
+    anchor's own pixel; one that depends on each image's content does not."""
+    from defeat.losses.contrastive import other_image_negatives
+    B, n, H, W = 4, 4, 20, 30
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    code = torch.stack([torch.sin(u / 9.0), torch.cos(u / 9.0), torch.sin(v / 7.0), torch.cos(v / 7.0)])
+    positional = torch.nn.functional.normalize(code, dim=0)[None].expand(B, -1, -1, -1)
+    g = torch.Generator().manual_seed(0)
+    appearance = torch.nn.functional.normalize(torch.randn(B, n, H, W, generator=g, dtype=torch.float64), dim=1)
+    src = torch.stack([torch.randint(0, W, (B, 50), generator=g), torch.randint(0, H, (B, 50), generator=g)], -1)
+    none = torch.zeros(B, 50, 1, 2, dtype=torch.long), torch.zeros(B, 50, 1, dtype=torch.bool)
+
+    def neg_mean(f):
+        other = other_image_negatives(f, src, 8, 3.0, torch.Generator().manual_seed(1))
+        t = pixelwise_contrastive(f, f, src, src, torch.ones(B, 50, dtype=torch.bool), *none, margin=0.5, other=other)
+        return t.neg_sum.item() / t.n_neg.item()
+
+    assert neg_mean(positional) > 0.02          # within 3 px the positional code is closer than the margin
+    assert neg_mean(appearance) < 1e-3          # independent unit vectors lie about sqrt(2) apart

@@ -140,3 +140,20 @@ def test_gradcheck_through_both_feature_maps():
         return known_warp_contrastive(a, b, M, 30, 3, 2.0, "global+local", (1.0, 3.0), 3.0, _gen(10)).loss
 
     assert torch.autograd.gradcheck(fn, (f_src, f_warp), eps=1e-6, atol=1e-5)
+
+
+def test_other_image_negatives_reach_the_known_warp_term():
+    """other_negatives > 0 adds negatives in another frame of the batch near the source pixel: a code of position
+    shared by every frame is punished there; 0 is the term as before, bit for bit (no extra random draws)."""
+    H, W = 12, 16
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    code = F.normalize(torch.stack([torch.sin(u / 5), torch.cos(u / 5), torch.sin(v / 4), torch.cos(v / 4)]), dim=0)
+    f = code[None].expand(2, -1, -1, -1)
+    M = torch.cat([_shift(3, 1), _shift(-2, 2)])
+
+    def loss(n):
+        return known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3), other_negatives=n)
+
+    off, on = loss(0), loss(4)
+    assert torch.equal(off.loss, known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3)).loss)
+    assert on.n_neg > off.n_neg and on.loss > off.loss + 1e-3
