@@ -144,7 +144,8 @@ def test_gradcheck_through_both_feature_maps():
 
 def test_other_image_negatives_reach_the_known_warp_term():
     """other_negatives > 0 adds negatives in another frame of the batch near the source pixel: a code of position
-    shared by every frame is punished there; 0 is the term as before, bit for bit (no extra random draws)."""
+    shared by every frame is punished there. Their draws come after the positives' and the mined negatives', so
+    those are unchanged and only the added pairs differ."""
     H, W = 12, 16
     v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
     code = F.normalize(torch.stack([torch.sin(u / 5), torch.cos(u / 5), torch.sin(v / 4), torch.cos(v / 4)]), dim=0)
@@ -155,5 +156,6 @@ def test_other_image_negatives_reach_the_known_warp_term():
         return known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3), other_negatives=n)
 
     off, on = loss(0), loss(4)
-    assert torch.equal(off.loss, known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3)).loss)
-    assert on.n_neg > off.n_neg and on.loss > off.loss + 1e-3
+    assert torch.equal(on.pos_sum, off.pos_sum) and torch.equal(on.n_pos, off.n_pos)
+    assert int(on.n_neg - off.n_neg) == 4 * int(on.n_pos)      # every positive gets its 4 (inside the frame)
+    assert on.neg_sum > off.neg_sum + 1e-3 and on.loss > off.loss + 1e-3
