@@ -59,6 +59,10 @@ class ModelConfig:
     # pixel and the branch weighted w, so that neither can outgrow the other (their raw norms drift apart
     # in training; docs/experiments.md).
     feat_local_mix: float = 0.0
+    # Where FeatNet's last 3x3 convolution runs: "half" (official: on the fused 1/4-resolution maps upsampled
+    # to 1/2) or "quarter" (on those maps before the upsampling). Its input holds nothing finer than 1/4, and at
+    # half resolution it is over half of FeatNet's arithmetic (docs/experiments.md).
+    feat_fuse_at: Literal["half", "quarter"] = "half"
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
     use_features: bool = True

@@ -26,7 +26,7 @@ def net_config(cfg: dict) -> NetConfig:
                      pose_rot_scale=m["pose_rot_scale"], use_features=m["use_features"],
                      pretrained=m["pretrained"], feat_blocks=tuple(m["feat_blocks"]),
                      feat_local=m["feat_local"], feat_local_input=m["feat_local_input"],
-                     feat_local_mix=m["feat_local_mix"])
+                     feat_local_mix=m["feat_local_mix"], feat_fuse_at=m["feat_fuse_at"])
 
 
 def loss_config(cfg: dict) -> LossConfig:

@@ -24,7 +24,8 @@ class NetConfig:
     ImageNet ResNet file for DispNet's encoder (width 64 only); pose_pretrained: the same for PoseNet, defaulting
     to ``pretrained`` when both encoders have the same depth. None = from scratch. feat_blocks: residual blocks
     in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model). feat_local: FeatNet's
-    full-resolution branch, feat_local_input what it sees and feat_local_mix how it joins (:class:`FeatNet`).
+    full-resolution branch, feat_local_input what it sees and feat_local_mix how it joins, feat_fuse_at the
+    resolution of the fusing convolution (:class:`FeatNet`).
     """
 
     num_layers: int = ModelConfig.num_layers
@@ -41,6 +42,7 @@ class NetConfig:
     feat_local: bool = ModelConfig.feat_local
     feat_local_input: str = ModelConfig.feat_local_input
     feat_local_mix: float = ModelConfig.feat_local_mix
+    feat_fuse_at: str = ModelConfig.feat_fuse_at
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:
@@ -54,7 +56,7 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
     })
     if cfg.use_features:
         nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local,
-                               cfg.feat_local_input, cfg.feat_local_mix)
+                               cfg.feat_local_input, cfg.feat_local_mix, cfg.feat_fuse_at)
 
     pose_weights = cfg.pose_pretrained
     if pose_weights is None and cfg.pretrained is not None and cfg.pose_num_layers == cfg.num_layers:

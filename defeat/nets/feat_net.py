@@ -9,6 +9,7 @@ Layout of the official DeFeat-Net FeatNet (a PSMNet-style feature extractor), wi
   ConvBlock and upsampled back;
 - fusion: [layer2, layer4, 4 SPP branches] (10w channels) upsampled to 1/2, ``last_conv`` (3x3 to 4w, 1x1 to w)
   plus the ``first_conv`` skip, upsampled to full resolution, ``feature_conv`` 1x1 to n, L2-normalised.
+  (Option, not official: ``last_conv`` at 1/4 before the upsampling, ``fuse_at="quarter"``.)
 
 Upsampling is bilinear with align_corners=True as in the official code (so its checkpoints behave the same).
 
@@ -34,6 +35,7 @@ from torch import nn
 from .layers import ConvBlock, ResidualBlock, check_image, scaled_channels, unit_channels
 
 SPP_POOLS = (32, 16, 8, 4)
+FUSE_AT = ("half", "quarter")
 STAGE_BLOCKS = (3, 16, 3, 3)
 LCN_WINDOW = 7      # px: the window of the local mean and standard deviation
 LCN_EPS = 1e-3      # intensity floor of the local standard deviation (images in [0, 1]; night texture is faint)
@@ -120,10 +122,13 @@ class FeatNet(nn.Module):
             (:func:`local_orientation`).
         local_mix: 0: the branch's output is added to the context path's; w > 0: both are unit-normalised
             per pixel first and the branch's weighted w (their relative scale is then fixed).
+        fuse_at: "half" (official): ``last_conv`` runs on the fused maps upsampled to 1/2 resolution;
+            "quarter": it runs on them at 1/4 and its output is upsampled (the same weights, 4x less arithmetic).
     """
 
     def __init__(self, n_dims: int = 32, width: int = 32, blocks: tuple[int, int, int, int] = STAGE_BLOCKS,
-                 local_branch: bool = False, local_input: str = "contrast", local_mix: float = 0.0) -> None:
+                 local_branch: bool = False, local_input: str = "contrast", local_mix: float = 0.0,
+                 fuse_at: str = "half") -> None:
         super().__init__()
         if n_dims < 1 or width < 1 or len(blocks) != 4 or min(blocks) < 1:
             raise ValueError(f"FeatNet: need n_dims >= 1, width >= 1 and four stage block counts >= 1, "
@@ -132,7 +137,10 @@ class FeatNet(nn.Module):
             raise ValueError(f"FeatNet: local_mix must be >= 0, got {local_mix}")
         if local_input not in LOCAL_INPUTS:
             raise ValueError(f"FeatNet: local_input must be one of {sorted(LOCAL_INPUTS)}, got {local_input!r}")
+        if fuse_at not in FUSE_AT:
+            raise ValueError(f"FeatNet: fuse_at must be one of {FUSE_AT}, got {fuse_at!r}")
         self.local_input, local_ch = LOCAL_INPUTS[local_input]
+        self.fuse_at = fuse_at
         self.n_dims, self.width, self.local_mix = n_dims, width, float(local_mix)
         w = width
         c2, c4 = scaled_channels(64, w, 32), scaled_channels(128, w, 32)
@@ -177,8 +185,11 @@ class FeatNet(nn.Module):
         raw = self.layer2(self.layer1(skip))             # (B, 2w, H/4, W/4)
         deep = self.layer4(self.layer3(raw))             # (B, 4w, H/4, W/4)
         pyramid = [_upsample_like(branch(deep), raw) for branch in self.spp_module]
-        fused = _upsample_like(torch.cat([raw, deep, *pyramid], dim=1), skip)
-        out = self.last_conv(fused) + skip
+        fused = torch.cat([raw, deep, *pyramid], dim=1)    # (B, 10w, H/4, W/4)
+        if self.fuse_at == "quarter":
+            out = _upsample_like(self.last_conv(fused), skip) + skip
+        else:
+            out = self.last_conv(_upsample_like(fused, skip)) + skip
         out = self.feature_conv(_upsample_like(out, x))
         if self.local is not None:
             local = self.local(self.local_input(x))

@@ -25,18 +25,31 @@ def _fmix(h: np.ndarray) -> np.ndarray:
     return h ^ (h >> np.uint32(16))
 
 
+def _start(key: int) -> np.ndarray:
+    return np.full((), (int(key) * 0x9E3779B1 + 0x165667B1) & 0xFFFFFFFF, dtype=np.uint32)
+
+
+def _absorb(h: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Mix one integer array into the running hash ``h``."""
+    a32 = (np.asarray(a, dtype=np.int64) & 0xFFFFFFFF).astype(np.uint32)
+    return _fmix(h ^ (a32 * _GOLD + np.uint32(0x27D4EB2D)))
+
+
+def _to01(h: np.ndarray) -> np.ndarray:
+    return h.astype(np.float64) / 4294967296.0
+
+
 def hash_u32(key: int, *ints: np.ndarray) -> np.ndarray:
     """Hash integer arrays (broadcast together) with an integer ``key`` to uint32."""
-    h = np.full((), (int(key) * 0x9E3779B1 + 0x165667B1) & 0xFFFFFFFF, dtype=np.uint32)
+    h = _start(key)
     for a in ints:
-        a32 = (np.asarray(a, dtype=np.int64) & 0xFFFFFFFF).astype(np.uint32)
-        h = _fmix(h ^ (a32 * _GOLD + np.uint32(0x27D4EB2D)))
+        h = _absorb(h, a)
     return h
 
 
 def hash01(key: int, *ints: np.ndarray) -> np.ndarray:
     """Hash integer arrays to float64 values uniform in [0, 1)."""
-    return hash_u32(key, *ints).astype(np.float64) / 4294967296.0
+    return _to01(hash_u32(key, *ints))
 
 
 def lod_fade(cell: float | np.ndarray, footprint: np.ndarray) -> np.ndarray:
@@ -52,10 +65,10 @@ def value_noise(x: np.ndarray, y: np.ndarray, key: int, cell: float) -> np.ndarr
     fx = fx * fx * (3 - 2 * fx)  # smoothstep weights hide the lattice
     fy = fy * fy * (3 - 2 * fy)
     ix, iy = ix.astype(np.int64), iy.astype(np.int64)
-    v00 = hash01(key, ix, iy)
-    v10 = hash01(key, ix + 1, iy)
-    v01 = hash01(key, ix, iy + 1)
-    v11 = hash01(key, ix + 1, iy + 1)
+    # The hash absorbs x first, so the corners share its two x stages (the same values as hash01).
+    hx0, hx1 = _absorb(_start(key), ix), _absorb(_start(key), ix + 1)
+    v00, v01 = _to01(_absorb(hx0, iy)), _to01(_absorb(hx0, iy + 1))
+    v10, v11 = _to01(_absorb(hx1, iy)), _to01(_absorb(hx1, iy + 1))
     return (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
 
 
@@ -66,11 +79,18 @@ def fbm(x: np.ndarray, y: np.ndarray, key: int, cell: float, octaves: int,
     Octaves finer than a couple of pixels fade to zero so the pattern is
     band-limited at the pixel footprint.
     """
-    out = np.zeros(np.broadcast(x, y).shape)
+    x, y, footprint = np.broadcast_arrays(x, y, footprint)
+    out = np.zeros(x.shape)
     amp, total = 1.0, 0.0
     for o in range(octaves):
         c = cell / (2.0 ** o)
-        out += amp * lod_fade(c, footprint) * (value_noise(x, y, key + 977 * o, c) - 0.5)
+        fade = lod_fade(c, footprint)
+        # A faded octave adds exactly zero, so it is evaluated only where it is visible.
+        live = fade > 0
+        if live.all():
+            out += amp * fade * (value_noise(x, y, key + 977 * o, c) - 0.5)
+        elif live.any():
+            out[live] += amp * fade[live] * (value_noise(x[live], y[live], key + 977 * o, c) - 0.5)
         total += amp
         amp *= 0.5
     return out / total

@@ -106,6 +106,26 @@ def _windows(h: Hits, par: np.ndarray, inner: bool) -> tuple[np.ndarray, np.ndar
     return np.clip(cover, 0, 1), ci, ri
 
 
+def _bricks(key: int, h: Hits, par: np.ndarray, base: np.ndarray) -> np.ndarray:
+    row = np.floor(h.t / 0.077).astype(np.int64)
+    sb = h.s + 0.125 * (row % 2)
+    brick_id = np.floor(sb / 0.25).astype(np.int64)
+    brick_var = 1 + 0.35 * (hash01(key + 1, row, brick_id, h.obj) - 0.5) * lod_fade(0.077, h.fp)
+    mortar = 1 - (1 - pulses(h.t, 0.077, 0.0, 0.013, h.fp)) * (1 - pulses(sb, 0.25, 0.0, 0.013, h.fp))
+    return _mix(base * brick_var[:, None], np.array([0.72, 0.7, 0.65]), mortar)
+
+
+def _plaster(key: int, h: Hits, par: np.ndarray, base: np.ndarray) -> np.ndarray:
+    return base * (1 + 0.12 * fbm(h.s, h.t, key + 2, 0.3, 3, h.fp))[:, None]
+
+
+def _panels(key: int, h: Hits, par: np.ndarray, base: np.ndarray) -> np.ndarray:
+    s, t, fp = h.s, h.t, h.fp
+    seams = 1 - (1 - pulses(s, 1.5, 0.0, 0.03, fp)) * (1 - pulses(t, par[:, 1], 0.0, 0.03, fp))
+    panel_id = hash01(key + 3, np.floor(s / 1.5).astype(np.int64), np.floor(t / par[:, 1]).astype(np.int64), h.obj)
+    return base * ((1 + 0.15 * (panel_id - 0.5) * lod_fade(1.5, fp)) * (1 - 0.5 * seams))[:, None]
+
+
 def _facade(town: Town, h: Hits, night: bool) -> tuple[np.ndarray, np.ndarray]:
     key = town.seed * 31 + 4
     par, base = town.obj_par[h.obj], town.obj_color[h.obj]
@@ -113,17 +133,11 @@ def _facade(town: Town, h: Hits, night: bool) -> tuple[np.ndarray, np.ndarray]:
     style = par[:, 0].astype(int)
     # Wall: bricks, plaster or concrete panels, all with large-scale weathering.
     stain = 1 + 0.25 * fbm(s + 37 * h.obj, t, key, 3.0, 4, fp)
-    row = np.floor(t / 0.077).astype(np.int64)
-    sb = s + 0.125 * (row % 2)
-    brick_id = np.floor(sb / 0.25).astype(np.int64)
-    brick_var = 1 + 0.35 * (hash01(key + 1, row, brick_id, h.obj) - 0.5) * lod_fade(0.077, fp)
-    mortar = 1 - (1 - pulses(t, 0.077, 0.0, 0.013, fp)) * (1 - pulses(sb, 0.25, 0.0, 0.013, fp))
-    brick = _mix(base * brick_var[:, None], np.array([0.72, 0.7, 0.65]), mortar)
-    plaster = base * (1 + 0.12 * fbm(s, t, key + 2, 0.3, 3, fp))[:, None]
-    seams = 1 - (1 - pulses(s, 1.5, 0.0, 0.03, fp)) * (1 - pulses(t, par[:, 1], 0.0, 0.03, fp))
-    panel_id = hash01(key + 3, np.floor(s / 1.5).astype(np.int64), np.floor(t / par[:, 1]).astype(np.int64), h.obj)
-    panels = base * ((1 + 0.15 * (panel_id - 0.5) * lod_fade(1.5, fp)) * (1 - 0.5 * seams))[:, None]
-    wall = np.where((style == BRICK)[:, None], brick, np.where((style == PANELS)[:, None], panels, plaster))
+    wall = np.empty((len(s), 3))
+    brick, panels = style == BRICK, style == PANELS
+    for sel, pattern in ((brick, _bricks), (panels, _panels), (~(brick | panels), _plaster)):
+        if sel.any():  # each pattern only where it is the wall's style
+            wall[sel] = pattern(key, h.take(sel), par[sel], base[sel])
     wall = wall * stain[:, None]
     # A darker plinth band at street level.
     wall = _mix(wall, wall * 0.55, band(t, 0.0, 0.45, fp))

@@ -263,3 +263,41 @@ def test_featnet_local_mix_fixes_the_two_paths_relative_weight() -> None:
         assert not torch.allclose(plain_sum, got, atol=1e-3)
     with pytest.raises(ValueError, match="local_mix"):
         FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True, local_mix=-1.0)
+
+
+def test_featnet_fuse_at_quarter_runs_last_conv_before_the_upsampling() -> None:
+    """fuse_at="quarter": the same parameters, ``last_conv`` sees the fused maps at 1/4 resolution (a quarter of
+    its arithmetic), and its output, upsampled bilinearly to 1/2, joins the skip; "half" is the official order."""
+    seen = {}
+    x = _images(2, 64, 96)
+    nets = {}
+    for at in ("half", "quarter"):
+        torch.manual_seed(0)
+        net = nets[at] = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), fuse_at=at).eval()
+        net.last_conv.register_forward_hook(lambda m, i, o, at=at: seen.update({at: (i[0].shape, o)}))
+        out = net(x)
+        assert out.shape == (2, 6, 64, 96)
+        torch.testing.assert_close(out.norm(dim=1), torch.ones(2, 64, 96))
+    assert seen["half"][0][-2:] == (32, 48) and seen["quarter"][0][-2:] == (16, 24)
+    assert [p.shape for p in nets["half"].parameters()] == [p.shape for p in nets["quarter"].parameters()]
+    # The quarter path rebuilt by hand from the half net's own modules (the two nets share their initialisation).
+    half = nets["half"]
+    with torch.no_grad():
+        skip = half.first_conv(x)
+        raw = half.layer2(half.layer1(skip))
+        deep = half.layer4(half.layer3(raw))
+        fused = torch.cat([raw, deep, *(F.interpolate(b(deep), size=raw.shape[-2:], mode="bilinear",
+                                                      align_corners=True) for b in half.spp_module)], 1)
+        mid = F.interpolate(half.last_conv(fused), size=skip.shape[-2:], mode="bilinear", align_corners=True) + skip
+        ref = half.feature_conv(F.interpolate(mid, size=x.shape[-2:], mode="bilinear", align_corners=True))
+        ref = ref / ref.norm(dim=1, keepdim=True)
+        torch.testing.assert_close(nets["quarter"](x), ref)
+    with pytest.raises(ValueError, match="fuse_at"):
+        FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), fuse_at="eighth")
+
+
+def test_build_networks_passes_feat_fuse_at() -> None:
+    nets = build_networks(NetConfig(width=16, feat_width=8, feat_dims=16, feat_blocks=(1, 1, 1, 1),
+                                    feat_fuse_at="quarter"))
+    assert nets["feat"].fuse_at == "quarter"
+    assert build_networks(SMALL)["feat"].fuse_at == "half"
