@@ -31,8 +31,9 @@ model:
   # largely positional, and a point was not told from its neighbour a few pixels on (docs/experiments.md,
   # "A local branch for FeatNet"). The committed run grew it at step 5000 (defeat.train_state grow).
   feat_local: true
-  # FeatNet's fusing 3x3 convolution on its 1/4-resolution input, before the upsampling: a training step about
-  # a fifth faster on 2 cores, inference at 192x640 faster still (docs/experiments.md, "FeatNet's fusion at 1/4").
+  # FeatNet's fusing 3x3 convolution on its 1/4-resolution input, before the upsampling: that input holds nothing
+  # finer than 1/4, and at 1/2 the convolution was over half of FeatNet's arithmetic (docs/experiments.md,
+  # "FeatNet's fusion at 1/4").
   feat_fuse_at: quarter
 loss:
   max_positives: 4000

@@ -274,11 +274,11 @@ def test_featnet_fuse_at_quarter_runs_last_conv_before_the_upsampling() -> None:
     for at in ("half", "quarter"):
         torch.manual_seed(0)
         net = nets[at] = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), fuse_at=at).eval()
-        net.last_conv.register_forward_hook(lambda m, i, o, at=at: seen.update({at: (i[0].shape, o)}))
+        net.last_conv.register_forward_hook(lambda m, i, o, at=at: seen.update({at: i[0].shape}))
         out = net(x)
         assert out.shape == (2, 6, 64, 96)
         torch.testing.assert_close(out.norm(dim=1), torch.ones(2, 64, 96))
-    assert seen["half"][0][-2:] == (32, 48) and seen["quarter"][0][-2:] == (16, 24)
+    assert seen["half"][-2:] == (32, 48) and seen["quarter"][-2:] == (16, 24)
     assert [p.shape for p in nets["half"].parameters()] == [p.shape for p in nets["quarter"].parameters()]
     # The quarter path rebuilt by hand from the half net's own modules (the two nets share their initialisation).
     half = nets["half"]
