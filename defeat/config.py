@@ -97,6 +97,10 @@ class LossConfig:
     # local radius of the anchor's own pixel: a code of position or of a road scene's usual layout matches
     # there (defeat.losses.contrastive.other_image_negatives); self-supervised, 0: off (the paper's objective).
     other_image_negatives: int = 0
+    # Their margin (None: ``margin``). Why one of their own: the trained descriptors fill only a cap of the sphere,
+    # and pairs of another image at the anchor's place lie about one margin apart, so the layout code that makes
+    # them a little alike is not pushed on where they lie just beyond it (docs/experiments.md).
+    other_image_margin: Optional[float] = None
     # Known-warp positives (defeat.losses.known_warp): contrastive loss between each target frame
     # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
     known_warp_weight: float = 0.0
@@ -203,6 +207,9 @@ def validate(cfg: dict) -> dict:
     for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
+    if out["loss"]["other_image_margin"] is not None and not out["loss"]["other_image_margin"] > 0:
+        raise ConfigError(f"config key 'loss.other_image_margin' must be > 0 (or null: loss.margin), "
+                          f"got {out['loss']['other_image_margin']}")
     xd = out["cross_domain"]
     if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")

@@ -18,6 +18,8 @@ Writes FILE.json with:
   T_{t+1}_t with its translation times s, for each s of ``warp_scales``, and its argmin
   (a model that learned appearance: near 1; a positional code: 0); ``photo_warp_curve``, the
   same on the RGB images, is the control (its minimum must be at 1 for any model);
+- ``descriptor_spread``: half the mean squared distance between two of the N frames' descriptors drawn at
+  random (``eval.feature_diagnostics.descriptor_spread``; near 0: all in a narrow cone, inside any margin);
 - ``depth_spearman`` and ``depth_abs_rel``: rank correlation of DispNet's depth with the rendered depth
   and its median-scaled abs_rel (depth under 80 m; the sky excluded), the mean over the N frames;
   ``depth_by_range``: the same abs_rel within bands of true depth (``edges_m``; each frame median-scaled as a
@@ -46,6 +48,7 @@ import numpy as np
 import torch
 
 from eval.depth import compute_depth_metrics
+from eval.feature_diagnostics import descriptor_spread
 
 from . import __version__
 from .checkpoint import CheckpointError, file_sha256
@@ -210,7 +213,8 @@ def match_scores(feats: torch.Tensor, depths: torch.Tensor, K: torch.Tensor, seq
     for t, (src, dst) in zip(ts, gt if gt is not None else pair_matches(depths, K, seq, ts, pos)):
         w, c = true_match_counts(feats[pos[t]], feats[pos[t + 1]], src, dst)
         wins, n = wins + w, n + c
-    return {"positional_share": positional_share(feats[[pos[t] for t in ts]].numpy()),
+    first = feats[[pos[t] for t in ts]].numpy()
+    return {"positional_share": positional_share(first), "descriptor_spread": descriptor_spread(first),
             "true_match_rate": wins / n if n else None, "true_match_points": n}
 
 
@@ -411,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     tmr = "n/a" if r["true_match_rate"] is None else f"{r['true_match_rate']:.3f}"
     print(f"{r['sequence']} ({r['pairs']} pairs, {r['size'][0]}x{r['size'][1]}): positional share "
           f"{r['positional_share']:.3f}, true match beats same pixel {tmr} of {r['true_match_points']}, "
+          f"spread {r['descriptor_spread']:.3f}, "
           f"L_F argmin s = {r['feat_warp_argmin_scale']:g} (L_P {r['photo_warp_argmin_scale']:g}); {geometry}")
     ref = r["patch_reference"]
     ref_tmr = "n/a" if ref["true_match_rate"] is None else f"{ref['true_match_rate']:.3f}"

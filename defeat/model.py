@@ -114,7 +114,8 @@ class DeFeatModel(nn.Module):
         if known:
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,
-                lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill, lc.other_image_negatives).loss
+                lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill, lc.other_image_negatives,
+                lc.other_image_margin).loss
             out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)

@@ -141,6 +141,8 @@ def diagnostic_rows(s: dict) -> list[dict]:
         size = "x".join(str(v) for v in d.get("size") or [])
         out += [row("features", case, "positional share of descriptor variance", d.get("positional_share"),
                     f"{len(d.get('frames') or [])} frames at {size}; ~1: a code of pixel position"),
+                row("features", case, "descriptor spread", d.get("descriptor_spread"),
+                    "half the mean squared distance of two random descriptors; ~0: one narrow cone"),
                 row("features", case, "true match beats same pixel", d.get("true_match_rate"),
                     f"{d.get('true_match_points')} matches t -> t+1, flow > {d.get('min_flow_px')} px; 0: positional")]
         if cond == "day":

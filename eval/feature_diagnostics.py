@@ -11,6 +11,9 @@ meaningless. Two numbers tell the two apart:
 - ``true_match_rate``: how often the ground-truth match is closer in descriptor space than the
   same pixel of the other frame, over correspondences that moved more than a few pixels
   (a positional code loses every time: 0; descriptors of appearance win nearly always).
+- ``descriptor_spread``: how far unit descriptors spread over the sphere, half the mean squared
+  distance between two of them drawn at random (0: all one vector; 1: mean zero). A contrastive
+  margin means something only at the scale the descriptors spread to.
 
 These are the bench's reference implementations (pure numpy); ``defeat.diagnose`` computes the
 same quantities from a checkpoint and the bench scores what it writes.
@@ -38,6 +41,22 @@ def positional_share(desc: np.ndarray) -> float:
         return 0.0
     between = F.shape[0] * float(((F.mean(axis=0, keepdims=True) - mu) ** 2).sum())
     return between / total
+
+
+def descriptor_spread(desc: np.ndarray) -> float:
+    """``1 - ||mean descriptor||^2`` of unit descriptor maps ``desc`` (N, n, H, W), in [0, 1].
+
+    For unit vectors this is half the mean squared distance ``E ||a - b||^2 / 2`` between two descriptors
+    drawn independently (with replacement) from all frames and pixels.
+    """
+    F = np.asarray(desc, dtype=np.float64)
+    if F.ndim != 4 or F.size == 0:
+        raise ValueError(f"need descriptor maps (N, n, H, W), got {F.shape}")
+    norms = np.sqrt((F * F).sum(axis=1))
+    if not np.allclose(norms, 1.0, atol=1e-3):
+        raise ValueError(f"descriptor_spread needs unit descriptors, got norms in [{norms.min():.3g}, {norms.max():.3g}]")
+    mean = F.mean(axis=(0, 2, 3))
+    return float(1.0 - mean @ mean)
 
 
 def true_match_counts(f_a: np.ndarray, f_b: np.ndarray, src: np.ndarray, dst: np.ndarray,

@@ -62,7 +62,8 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
                           tgt_pix: torch.Tensor, pos_valid: torch.Tensor, neg_pix: torch.Tensor,
                           neg_valid: torch.Tensor, margin: float = 0.5,
                           positive_margin: float = 0.0,
-                          other: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> ContrastiveTerms:
+                          other: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+                          other_margin: float | None = None) -> ContrastiveTerms:
     """Positive term ``max(0, d - m_p)^2 / 2`` and negative term ``max(0, m - d)^2 / 2``, ``d = ||f1 - f2||``.
 
     With ``m_p = 0`` (the paper's eq. 7) the positive term is ``d^2 / 2``.
@@ -82,6 +83,7 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
         other: optional negatives from other maps, ``(f_other (B, n, H'', W''), other_pix (B, P, M, 2),
             other_valid (B, P, M))``, paired with ``p1`` of the same row and pooled with the mined ones
             (:func:`other_image_negatives`).
+        other_margin: the margin of those negatives (None: ``margin``).
     Returns:
         :class:`ContrastiveTerms` (sums are over valid pairs; counts as float tensors).
     """
@@ -103,7 +105,8 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
     if other is not None:
         f_other, other_pix, other_valid = other
         o_sum, o_n = _negative_sums(f1, _features_at(f_other, other_pix),
-                                    (other_valid & pos_valid[:, :, None]).to(f1.dtype), margin)
+                                    (other_valid & pos_valid[:, :, None]).to(f1.dtype),
+                                    margin if other_margin is None else other_margin)
         neg_sum, n_neg = neg_sum + o_sum, n_neg + o_n
     return ContrastiveTerms(pos_sum=(pos_terms * pos_w).sum(), neg_sum=neg_sum, n_pos=pos_w.sum(), n_neg=n_neg)
 

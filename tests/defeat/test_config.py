@@ -82,6 +82,13 @@ def test_known_warp_chances_must_lie_in_the_unit_interval(key):
         validate({"loss": {key: 1.5}})
 
 
+def test_other_image_margin_is_positive_or_null():
+    assert validate({})["loss"]["other_image_margin"] is None
+    assert validate({"loss": {"other_image_margin": 1.0}})["loss"]["other_image_margin"] == 1.0
+    with pytest.raises(ConfigError, match=r"'loss\.other_image_margin' must be > 0"):
+        validate({"loss": {"other_image_margin": 0.0}})
+
+
 def test_camera_light_needs_sequences_not_a_split():
     with pytest.raises(ConfigError, match="data.camera_light"):
         validate({"data": {"sequences": [], "split": "splits/eigen_zhou/train_files.txt", "camera_light": True}})

@@ -88,13 +88,15 @@ def test_cli_writes_the_record(world, checkpoint, tmp_path, capsys):
     r = json.loads(out.read_text())
     assert r["frames"] == [0, 3] and r["pairs"] == 2 and r["size"] == list(SIZE)
     assert 0.0 <= r["positional_share"] <= 1.0 and 0.0 <= r["true_match_rate"] <= 1.0
+    assert 0.0 < r["descriptor_spread"] <= 1.0
     assert r["true_match_points"] > 0 and r["warp_pixels"] > 0
     assert len(r["feat_warp_curve"]) == len(r["photo_warp_curve"]) == len(r["warp_scales"]) == 8
     assert r["feat_warp_argmin_scale"] == r["warp_scales"][int(np.argmin(r["feat_warp_curve"]))]
     assert r["photo_warp_argmin_scale"] == 1.0
     assert r["config"]["model"]["feat_dims"] == 8 and r["version"] and len(r["checkpoint_sha256"]) == 64
     assert -1.0 <= r["depth_spearman"] <= 1.0 and r["depth_abs_rel"] >= 0 and -1.0 <= r["pose_translation_cos"] <= 1.0
-    assert "positional share" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "positional share" in printed and "spread" in printed
     # --size rescales the frames and K with them
     assert dg.main(["--checkpoint", str(checkpoint), "--sequence", str(world.root), "--frames", "2",
                     "--size", "32x96", "--out", str(out)]) == 0

@@ -245,7 +245,7 @@ def test_features_section_end_to_end(tmp_path, capsys):
 
 
 def test_feature_diagnostic_and_pair_rows():
-    diag = {"positional_share": 0.97, "true_match_rate": 0.3, "true_match_points": 1000, "min_flow_px": 5.0,
+    diag = {"positional_share": 0.97, "descriptor_spread": 0.01, "true_match_rate": 0.3, "true_match_points": 1000, "min_flow_px": 5.0,
             "feat_warp_argmin_scale": 0.25, "photo_warp_argmin_scale": 1.0, "frames": list(range(12)),
             "size": [96, 320]}
     pair = {"pair": 0, "same_place": {"matches": 40, "inliers": 30}, "other_place": {"matches": 50, "inliers": 10},
@@ -258,6 +258,7 @@ def test_feature_diagnostic_and_pair_rows():
     assert _rows_by(rows, "features", day, "positional share of descriptor variance")["value"] == 0.97
     assert "12 frames at 96x320" in _rows_by(rows, "features", day, "positional share of descriptor variance")["note"]
     assert _rows_by(rows, "features", day, "true match beats same pixel")["value"] == 0.3
+    assert _rows_by(rows, "features", day, "descriptor spread")["value"] == 0.01
     got = _rows_by(rows, "features", day, "L_F argmin translation scale")
     assert got["value"] == 0.25 and "L_P (RGB control) argmin 1.0" in got["note"]
     night = [r for r in rows if r["case"] == "synthetic_night, featnet"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval.feature_diagnostics import positional_share, true_match_counts, true_match_rate
+from eval.feature_diagnostics import descriptor_spread, positional_share, true_match_counts, true_match_rate
 
 
 def _share_brute(desc: np.ndarray) -> float:
@@ -89,3 +89,25 @@ def test_shifted_copy_always_wins_positional_code_never():
     assert true_match_counts(f_a, f_b, src, src + [3.0, 0.0], min_flow=2.0)[1] == len(src)
     with pytest.raises(ValueError):
         true_match_rate(f_a, f_b[:, :5], src, dst)
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def test_descriptor_spread_is_half_the_mean_squared_distance_of_all_pairs():
+    rng = np.random.default_rng(2)
+    desc = _unit(rng.normal(size=(3, 4, 3, 5)) + np.array([2.0, 0, 0, 0])[None, :, None, None])
+    vecs = desc.transpose(0, 2, 3, 1).reshape(-1, 4)
+    brute = np.mean([[np.sum((a - b) ** 2) for b in vecs] for a in vecs]) / 2.0   # every ordered pair
+    assert descriptor_spread(desc) == pytest.approx(brute, rel=1e-12)
+    assert 0.05 < descriptor_spread(desc) < 0.9
+
+
+def test_descriptor_spread_of_one_vector_is_zero_and_of_opposite_pairs_one():
+    one = _unit(np.ones((2, 3, 4, 4)))
+    assert descriptor_spread(one) == pytest.approx(0.0, abs=1e-12)
+    both = np.concatenate([one, -one])
+    assert descriptor_spread(both) == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(ValueError, match="unit"):
+        descriptor_spread(2.0 * one)

@@ -160,16 +160,19 @@ def test_other_image_negatives_lie_near_the_anchor_in_the_previous_image():
     assert other_image_negatives(F1[:1], src[:1], 6, 2.5, g) is None   # one image: no other place to take them from
 
 
-def test_other_image_negatives_pool_with_the_mined_ones_as_a_per_pair_loop_does():
+@pytest.mark.parametrize("other_margin", [None, 0.7])
+def test_other_image_negatives_pool_with_the_mined_ones_as_a_per_pair_loop_does(other_margin):
     from defeat.losses.contrastive import other_image_negatives
     F1, F2, src, tgt, neg, g = _other_case()
     m = 1.1
+    mo = m if other_margin is None else other_margin
     pv = torch.tensor([[True] * 5, [True, False, True, True, True], [True] * 5])
     nv = torch.ones(3, 5, 2, dtype=torch.bool)
     f_other, opix, ok = other_image_negatives(F1, src, 4, 3.0, g)
     ok = ok.clone()
     ok[2, 3, 1] = False
-    t = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m, other=(f_other, opix, ok))
+    t = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m, other=(f_other, opix, ok),
+                              other_margin=other_margin)
     neg_sum, n_neg = 0.0, 0
     for b in range(3):
         for p in range(5):
@@ -182,7 +185,7 @@ def test_other_image_negatives_pool_with_the_mined_ones_as_a_per_pair_loop_does(
             for j in range(4):   # other-image negatives in the previous sample's anchor frame
                 if ok[b, p, j]:
                     d = np.linalg.norm(a - F1[(b - 1) % 3, :, opix[b, p, j, 1], opix[b, p, j, 0]].numpy())
-                    neg_sum, n_neg = neg_sum + 0.5 * max(0.0, m - d) ** 2, n_neg + 1
+                    neg_sum, n_neg = neg_sum + 0.5 * max(0.0, mo - d) ** 2, n_neg + 1
     assert t.n_neg.item() == n_neg and t.neg_sum.item() == pytest.approx(neg_sum, abs=1e-12)
     plain = pixelwise_contrastive(F1, F2, src, tgt, pv, neg, nv, margin=m)
     assert t.pos_sum.item() == plain.pos_sum.item() and t.n_pos.item() == plain.n_pos.item()
@@ -197,7 +200,7 @@ def test_other_image_negatives_gradients():
     F1.requires_grad_()
     F2.requires_grad_()
     fn = lambda a, b: pixelwise_contrastive(a, b, src, tgt, pv, neg, nv, margin=2.0,
-                                            other=(a.roll(1, dims=0), opix, ok)).loss
+                                            other=(a.roll(1, dims=0), opix, ok), other_margin=1.7).loss
     assert torch.autograd.gradcheck(fn, (F1, F2))
 
 

@@ -224,3 +224,20 @@ def test_positive_margin_reaches_the_video_positives():
     spared = contrastive(positive_margin=3.0)   # descriptors are unit vectors: every distance is at most 2
     assert 0 < spared < paper
     assert contrastive(positive_margin=0.05) > spared
+
+
+def test_other_image_margin_reaches_the_video_negatives_in_another_image():
+    """loss.other_image_margin: None is loss.margin bit for bit; a wider one raises only the other-image pairs'
+    part (random unit descriptors lie about sqrt(2) apart, beyond 0.5 and inside 1.9), and without other-image
+    negatives it changes nothing."""
+    images, disps, aa, tr, K, feats = _random_batch()
+    poses = _poses(aa, tr)
+
+    def contrastive(**kw):
+        cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, automask=False, **kw)
+        return defeat_objective(images, disps, poses, K, feats, cfg, torch.Generator().manual_seed(0))["contrastive"]
+
+    plain = contrastive(other_image_negatives=3)
+    assert torch.equal(contrastive(other_image_negatives=3, other_image_margin=0.5), plain)
+    assert contrastive(other_image_negatives=3, other_image_margin=1.9) > plain + 1e-2
+    assert torch.equal(contrastive(other_image_margin=1.9), contrastive())

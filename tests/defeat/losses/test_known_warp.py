@@ -152,10 +152,16 @@ def test_other_image_negatives_reach_the_known_warp_term():
     f = code[None].expand(2, -1, -1, -1)
     M = torch.cat([_shift(3, 1), _shift(-2, 2)])
 
-    def loss(n):
-        return known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3), other_negatives=n)
+    def loss(n, other_margin=None):
+        return known_warp_contrastive(f, f, M, 500, 4, 0.5, "local", (1.0, 3.0), 3.0, _gen(3), other_negatives=n,
+                                      other_margin=other_margin)
 
     off, on = loss(0), loss(4)
     assert torch.equal(on.pos_sum, off.pos_sum) and torch.equal(on.n_pos, off.n_pos)
     assert int(on.n_neg - off.n_neg) == 4 * int(on.n_pos)      # every positive gets its 4 (inside the frame)
     assert on.neg_sum > off.neg_sum + 1e-3 and on.loss > off.loss + 1e-3
+    # Their own margin reaches them: the margin itself changes nothing, a wider one only their part of the sum.
+    assert torch.equal(loss(4, 0.5).neg_sum, on.neg_sum)
+    wide = loss(4, 1.5)
+    assert torch.equal(wide.n_neg, on.n_neg) and wide.neg_sum > on.neg_sum + 1e-3
+    assert torch.equal(loss(0, 1.5).neg_sum, off.neg_sum)
