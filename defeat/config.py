@@ -101,6 +101,9 @@ class LossConfig:
     # and pairs of another image at the anchor's place lie about one margin apart, so the layout code that makes
     # them a little alike is not pushed on where they lie just beyond it (docs/experiments.md).
     other_image_margin: Optional[float] = None
+    # Weight of the layout penalty (defeat.losses.layout): the target frames of a batch are different places,
+    # and their descriptors at the same pixel should not agree; self-supervised, 0: off (the paper's objective).
+    layout_weight: float = 0.0
     # Known-warp positives (defeat.losses.known_warp): contrastive loss between each target frame
     # and a randomly warped, night-styled copy of it; self-supervised, 0: off (the paper's objective).
     known_warp_weight: float = 0.0
@@ -207,6 +210,8 @@ def validate(cfg: dict) -> dict:
     for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
+    if out["loss"]["layout_weight"] < 0:
+        raise ConfigError(f"config key 'loss.layout_weight' must be >= 0, got {out['loss']['layout_weight']}")
     if out["loss"]["other_image_margin"] is not None and not out["loss"]["other_image_margin"] > 0:
         raise ConfigError(f"config key 'loss.other_image_margin' must be > 0 (or null: loss.margin), "
                           f"got {out['loss']['other_image_margin']}")

@@ -14,6 +14,7 @@ from .data.night_style import NightStyle, degraded, night_style
 from .geometry import disp_to_depth, invert_transform, pose_vec_to_mat
 from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
+from .losses.layout import layout_penalty
 from .losses.objective import LossConfig, defeat_objective
 from .nets import NetConfig, build_networks
 
@@ -117,6 +118,9 @@ class DeFeatModel(nn.Module):
                 lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill, lc.other_image_negatives,
                 lc.other_image_margin).loss
             out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
+        if self.use_features and lc.layout_weight > 0 and B > 1:
+            out["layout"] = layout_penalty(feats[0])
+            out["loss"] = out["loss"] + lc.layout_weight * out["layout"]
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)
             out["loss"] = out["loss"] + self.cross_cfg["weight"] * out["cross_domain"]

@@ -82,6 +82,12 @@ def test_known_warp_chances_must_lie_in_the_unit_interval(key):
         validate({"loss": {key: 1.5}})
 
 
+def test_layout_weight_is_not_negative():
+    assert validate({})["loss"]["layout_weight"] == 0.0
+    with pytest.raises(ConfigError, match=r"'loss\.layout_weight' must be >= 0"):
+        validate({"loss": {"layout_weight": -0.1}})
+
+
 def test_other_image_margin_is_positive_or_null():
     assert validate({})["loss"]["other_image_margin"] is None
     assert validate({"loss": {"other_image_margin": 1.0}})["loss"]["other_image_margin"] == 1.0

@@ -72,7 +72,24 @@ def test_camera_light_divides_the_frames_the_losses_compare_not_the_network_inpu
 def test_paper_objective_has_no_known_warp_term():
     images, K = _batch()
     out = _model()(images, K, generator=torch.Generator().manual_seed(1))
-    assert "known_warp" not in out
+    assert "known_warp" not in out and "layout" not in out
+
+
+def test_layout_penalty_is_added_on_the_target_frames_and_trains_featnet_alone():
+    from defeat.losses.layout import layout_penalty
+    images, K = _batch(B=3)
+    images[:, 1] = 0.8 * images[:1, 1] + 0.2 * images[:, 1]    # three targets alike: they agree at each pixel
+    m = _model(layout_weight=0.3)
+    out = m(images, K, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        # FeatNet's one call over every frame of the batch (its batch norm sees them all), the targets' rows
+        want = layout_penalty(m.nets["feat"](images.flatten(0, 1)).unflatten(0, (3, 3))[:, 1])
+    assert out["layout"].item() == pytest.approx(want.item(), rel=1e-5) and want > 0
+    rest = out["photo"] + out["smooth"] + out["feat_warp"] + out["contrastive"]
+    assert out["loss"].item() == pytest.approx((rest + 0.3 * out["layout"]).item(), rel=1e-6)
+    out["layout"].backward()
+    assert sum(p.grad.abs().sum() for p in m.nets["feat"].parameters() if p.grad is not None) > 0
+    assert all(p.grad is None for p in m.nets["disp"].parameters())
 
 
 def test_feature_warp_counts_only_after_the_warm_up():
