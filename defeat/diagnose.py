@@ -19,7 +19,7 @@ Writes FILE.json with:
   (a model that learned appearance: near 1; a positional code: 0); ``photo_warp_curve``, the
   same on the RGB images, is the control (its minimum must be at 1 for any model);
 - ``descriptor_spread``: half the mean squared distance between two of the N frames' descriptors drawn at
-  random (``eval.feature_diagnostics.descriptor_spread``; near 0: all in a narrow cone, inside any margin);
+  random (``eval.feature_diagnostics.descriptor_spread``; near 0: all in a narrow cone about one direction);
 - ``depth_spearman`` and ``depth_abs_rel``: rank correlation of DispNet's depth with the rendered depth
   and its median-scaled abs_rel (depth under 80 m; the sky excluded), the mean over the N frames;
   ``depth_by_range``: the same abs_rel within bands of true depth (``edges_m``; each frame median-scaled as a

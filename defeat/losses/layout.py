@@ -4,9 +4,9 @@ A descriptor that codes where a pixel lies in the frame, or a road scene's usual
 below, facades at the sides), agrees across unrelated images at the same pixel. The images of a training
 batch show different places, so that agreement is measurable without any ground truth: with ``G_b(p)`` the
 descriptors of image b less the batch's mean descriptor, the penalty is the mean over pixels p and ordered
-pairs of different images (b, b') of ``<G_b(p), G_b'(p)>``, clamped at zero. On held-out frames the same
-quantity, over the variance, is the diagnostics' positional share (:func:`defeat.diagnose.positional_share`)
-up to its within-drive part.
+pairs of different images (b, b') of ``<G_b(p), G_b'(p)>``, clamped at zero. Over the descriptors' variance
+V it is ``(B s - 1) / (B - 1)``, s the positional share of the same B maps
+(:func:`eval.feature_diagnostics.positional_share`): zero where s is 1/B, what unrelated images give.
 """
 from __future__ import annotations
 

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from defeat.losses.layout import layout_covariance, layout_penalty
+from eval.feature_diagnostics import positional_share
 
 
 def _pairs_brute(f: torch.Tensor) -> float:
@@ -53,3 +54,14 @@ def test_layout_penalty_gradient():
          + 0.5 * torch.randn(3, 2, 3, 4, generator=g, dtype=torch.float64)).requires_grad_()
     assert layout_covariance(f).item() > 0      # away from the clamp's kink
     assert torch.autograd.gradcheck(layout_penalty, (f,))
+
+
+def test_over_the_variance_it_is_an_affine_function_of_the_positional_share():
+    """cov / V = (B s - 1) / (B - 1) with s the diagnostics' positional share of the same maps (written apart)."""
+    g = torch.Generator().manual_seed(3)
+    f = F.normalize(torch.randn(1, 4, 6, 7, generator=g, dtype=torch.float64)
+                    + 0.8 * torch.randn(5, 4, 6, 7, generator=g, dtype=torch.float64), dim=1)
+    B = f.shape[0]
+    var = ((f - f.mean(dim=(0, 2, 3), keepdim=True)) ** 2).sum(dim=1).mean()
+    s = positional_share(f.numpy())
+    assert (layout_covariance(f) / var).item() == pytest.approx((B * s - 1) / (B - 1), rel=1e-10)
