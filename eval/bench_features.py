@@ -223,8 +223,8 @@ def sand_section(ctx) -> dict:
 
 # Keys of defeat.diagnose's JSON the bench keeps (the rest, config included, stays in its file).
 DIAGNOSE_KEYS = ("positional_share", "descriptor_spread", "true_match_rate", "true_match_points", "min_flow_px",
-                 "warp_scales", "feat_warp_curve", "feat_warp_argmin_scale", "photo_warp_curve", "photo_warp_argmin_scale",
-                 "frames", "pairs", "size", "checkpoint")
+                 "warp_scales", "feat_warp_curve", "feat_warp_argmin_scale", "photo_warp_curve",
+                 "photo_warp_argmin_scale", "frames", "pairs", "size", "checkpoint")
 
 
 def diagnose_run(ctx, condition: str) -> dict:

@@ -54,7 +54,8 @@ def descriptor_spread(desc: np.ndarray) -> float:
         raise ValueError(f"need descriptor maps (N, n, H, W), got {F.shape}")
     norms = np.sqrt((F * F).sum(axis=1))
     if not np.allclose(norms, 1.0, atol=1e-3):
-        raise ValueError(f"descriptor_spread needs unit descriptors, got norms in [{norms.min():.3g}, {norms.max():.3g}]")
+        raise ValueError(f"descriptor_spread needs unit descriptors, got norms in "
+                         f"[{norms.min():.3g}, {norms.max():.3g}]")
     mean = F.mean(axis=(0, 2, 3))
     return float(1.0 - mean @ mean)
 

@@ -245,9 +245,9 @@ def test_features_section_end_to_end(tmp_path, capsys):
 
 
 def test_feature_diagnostic_and_pair_rows():
-    diag = {"positional_share": 0.97, "descriptor_spread": 0.01, "true_match_rate": 0.3, "true_match_points": 1000, "min_flow_px": 5.0,
-            "feat_warp_argmin_scale": 0.25, "photo_warp_argmin_scale": 1.0, "frames": list(range(12)),
-            "size": [96, 320]}
+    diag = {"positional_share": 0.97, "descriptor_spread": 0.01, "true_match_rate": 0.3, "true_match_points": 1000,
+            "min_flow_px": 5.0, "feat_warp_argmin_scale": 0.25, "photo_warp_argmin_scale": 1.0,
+            "frames": list(range(12)), "size": [96, 320]}
     pair = {"pair": 0, "same_place": {"matches": 40, "inliers": 30}, "other_place": {"matches": 50, "inliers": 10},
             "inlier_ratio": 3.0}
     s = {"error": "StepError: defeat.predict exited 1", "diagnostics": {"day": diag, "night": {"error": "boom"}},
