@@ -8,7 +8,9 @@ pose (`correspondences_from_depth`, with an occlusion check against the second d
 Every method is scored on the same rows and negatives: a point one method cannot describe
 (ORB and SIFT drop points near the border) is dropped for all of them. Points live at the
 ground truth's (render) resolution, where the classical descriptors are computed; FeatNet's
-maps, at the network resolution, are sampled at the same points rescaled.
+maps, at the network resolution, are sampled at the same points rescaled. Beside them stands
+"position", the points' own pixel coordinates as descriptors: what knowing where a point is, and
+nothing of what it looks like, scores on the same pairs.
 """
 from __future__ import annotations
 
@@ -23,7 +25,10 @@ from .bench_runner import SyntheticGT
 from .features import (correspondences_from_depth, hamming_distance, l2_distance, sample_descriptors,
                        sample_negatives, sand_from_distances, top1_rate)
 
-METHODS = ("featnet", "orb", "sift")
+# "position" is a reference, not a descriptor: a point's own pixel coordinates (u, v). Where the paired
+# views barely move (the day and night runs pass a place at nearly the same pose) it scores high by
+# global AUC alone, so a learned descriptor's figures mean something only above it.
+METHODS = ("featnet", "position", "orb", "sift")
 LOCAL_RADIUS = 25.0  # px at the render resolution (the SAND protocol's local window)
 # The top-1 test: a frame's worth of candidates (about the keypoints the SLAM front end keeps), shared by the
 # source points of a pair; those within FRAME_EXCLUDE_PX of a point's true match are not its competitors.
@@ -124,6 +129,7 @@ def pair_distances(pair: Pair, gts: dict[str, SyntheticGT], featmaps: dict[tuple
     Fa, Fb = featmaps[pair.a].astype(np.float32), featmaps[pair.b].astype(np.float32)
     desc_a["featnet"] = sample_descriptors(Fa, _to_map(src, ga.size, Fa.shape[1:]))
     desc_b["featnet"] = sample_descriptors(Fb, _to_map(pts_b_safe, hw, Fb.shape[1:]))
+    desc_a["position"], desc_b["position"] = src.astype(np.float64), pts_b_safe
     rows = valid_a & valid_b[:M]
     if not rows.any():
         return None

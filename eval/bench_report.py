@@ -117,11 +117,13 @@ def sand_rows(s: dict) -> list[dict]:
         if per is None:
             out.append(row("features", kind, "AUC global", None, "no usable pairs"))
             continue
-        for m in ("featnet", "orb", "sift"):
+        for m in ("featnet", "position", "orb", "sift"):
             if m not in per:
                 continue
             rec = per[m]
             note = f"{per['pairs']} pairs, {rec['points']} points"
+            if m == "position":
+                note += "; reference: the descriptor is the pixel (u, v) itself"
             out += [row("features", f"{kind}, {m}", "AUC global", rec.get("auc_global"), note),
                     row("features", f"{kind}, {m}", "AUC local", rec.get("auc_local")),
                     row("features", f"{kind}, {m}", f"top-1 of a frame's {n_frame} points", rec.get("top1_frame"))]

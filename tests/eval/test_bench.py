@@ -200,6 +200,31 @@ def test_score_pairs_prefers_true_descriptors(tmp_path):
     assert [x.b for x in p if x.kind == "day-night"] == [("night", x.a[1]) for x in p if x.kind == "day-night"]
 
 
+def test_position_reference_scores_what_pixel_distance_predicts(tmp_path):
+    """The "position" row uses the point's coordinates as its descriptor: its true-match distance is the flow,
+    and its global AUC is the chance that a describable pixel drawn anywhere lies farther from the source point
+    than that flow, counted here over every such pixel instead of the bench's sampled negatives."""
+    gt = _toy_world(tmp_path / "w", size=(112, 224))
+    h, w = gt.size
+    pairs = [Pair("day-day", ("day", 0), ("day", 2))]
+    maps = {("day", i): np.zeros((2, h // 2, w // 2), np.float32) for i in (0, 2)}
+    rec = score_pairs(pairs, {"day": gt}, maps, n_points=400, n_neg=20)["day-day"]["position"]
+    assert np.isclose(rec["mu_pos"], 20.0)  # the wall slides 10 px a frame, two frames apart
+    # every method is scored where ORB and SIFT can describe a point (the bench drops the rest for all)
+    vv, uu = np.mgrid[0:h, 0:w]
+    grid = np.stack([uu.ravel(), vv.ravel()], -1).astype(float)
+    gray = cv2.imread(str(gt.image_path(2)), cv2.IMREAD_GRAYSCALE)
+    ok = classical_descriptors("orb", gray, grid)[1] & classical_descriptors("sift", gray, grid)[1]
+    cand = grid[ok]
+    expect = []
+    for u, v in cand[::7]:  # a source point at (u + 20, v) in frame 0 matches (u, v) in frame 2
+        d_dst = np.hypot(*(cand - (u, v)).T)
+        far = np.hypot(*(cand - (u + 20, v)).T) > 20.0
+        expect.append(far[d_dst >= 1.0].mean())  # the sampler never draws the true match itself
+    assert abs(rec["auc_global"] - np.mean(expect)) < 0.03
+    assert 0.5 < rec["auc_global"] < 1.0 and rec["auc_local"] < rec["auc_global"]
+
+
 def test_features_section_end_to_end(tmp_path, capsys):
     """Renders a tiny world, runs defeat.predict on a tiny random checkpoint, scores SAND: the real pipeline."""
     import torch
