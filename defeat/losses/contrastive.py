@@ -45,7 +45,9 @@ def _features_at(feats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
 
     Integer coordinates are looked up directly (same values as bilinear sampling at pixel
     centres, but a much cheaper backward: rows are accumulated instead of grid_sample's scatter);
-    float coordinates are sampled bilinearly. Integer coordinates must lie inside the map.
+    float coordinates are sampled bilinearly. Integer coordinates must lie inside the map. The
+    look-up is ``index_select``, whose backward on the CPU is an ``index_add`` (advanced indexing's,
+    an accumulating ``index_put``, took about twice as long for the loss's millions of rows).
     """
     if pix.dtype.is_floating_point:
         return bilinear_sample(feats, pix.detach()).permute(0, 2, 3, 1)
@@ -55,7 +57,7 @@ def _features_at(feats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"integer feature coordinates must lie inside the {H}x{W} map")
     rows = (torch.arange(B, device=pix.device).view(B, 1, 1) * H + v) * W + u
     table = feats.permute(0, 2, 3, 1).reshape(B * H * W, n)
-    return table[rows]
+    return table.index_select(0, rows.reshape(-1)).view(*rows.shape, n)
 
 
 def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: torch.Tensor,

@@ -224,3 +224,31 @@ def test_other_image_negatives_punish_a_code_of_position_not_one_of_appearance()
 
     assert neg_mean(positional) > 0.02          # within 3 px the positional code is closer than the margin
     assert neg_mean(appearance) < 1e-3          # independent unit vectors lie about sqrt(2) apart
+
+
+def test_integer_lookup_equals_a_loop_and_bilinear_sampling_with_its_gradient():
+    """The integer path of the feature look-up (an index_select) against a per-point loop in float64, against
+    bilinear sampling at the same pixel centres (values and gradients, repeated points included), and gradcheck."""
+    from defeat.losses.contrastive import _features_at
+
+    g = torch.Generator().manual_seed(3)
+    B, n, H, W = 2, 3, 5, 7
+    feats = torch.randn(B, n, H, W, generator=g, dtype=torch.float64, requires_grad=True)
+    pix = torch.stack([torch.randint(0, W, (B, 4, 6), generator=g), torch.randint(0, H, (B, 4, 6), generator=g)], -1)
+    pix[0, 0, 1] = pix[0, 0, 0]  # a repeated point accumulates two rows of gradient
+    out = _features_at(feats, pix)
+    assert out.shape == (B, 4, 6, n)
+    for b in range(B):
+        for i in range(4):
+            for j in range(6):
+                u, v = pix[b, i, j].tolist()
+                assert torch.equal(out[b, i, j], feats[b, :, v, u])
+    w = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((out * w).sum(), feats)
+    ref = _features_at(feats, pix.to(torch.float64))  # the bilinear path, at pixel centres
+    assert torch.allclose(ref, out, atol=1e-12)
+    (grad_ref,) = torch.autograd.grad((ref * w).sum(), feats)
+    assert torch.allclose(grad, grad_ref, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda f: _features_at(f, pix), (feats,))
+    with pytest.raises(ValueError, match="inside"):
+        _features_at(feats, pix + torch.tensor([W, 0]))
