@@ -46,8 +46,8 @@ def _features_at(feats: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     Integer coordinates are looked up directly (same values as bilinear sampling at pixel
     centres, but a much cheaper backward: rows are accumulated instead of grid_sample's scatter);
     float coordinates are sampled bilinearly. Integer coordinates must lie inside the map. The
-    look-up is ``index_select``, whose backward on the CPU is an ``index_add`` (advanced indexing's,
-    an accumulating ``index_put``, took about twice as long for the loss's millions of rows).
+    look-up is ``index_select``, whose backward on the CPU is an ``index_add``: faster than advanced
+    indexing's accumulating ``index_put`` for the loss's millions of rows (docs/experiments.md).
     """
     if pix.dtype.is_floating_point:
         return bilinear_sample(feats, pix.detach()).permute(0, 2, 3, 1)
