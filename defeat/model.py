@@ -116,7 +116,7 @@ class DeFeatModel(nn.Module):
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,
                 lc.global_min_dist, generator, lc.positive_margin, lc.known_warp_fill, lc.other_image_negatives,
-                lc.other_image_margin).loss
+                lc.other_image_margin, lc.compile).loss
             out["loss"] = out["loss"] + lc.known_warp_weight * out["known_warp"]
         if self.use_features and lc.layout_weight > 0 and B > 1:
             out["layout"] = layout_penalty(feats[0])

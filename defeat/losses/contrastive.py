@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from ..geometry import bilinear_sample
+from .compiled import CompiledOrEager
 from .mining import mine_negatives
 
 
@@ -65,7 +66,7 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
                           neg_valid: torch.Tensor, margin: float = 0.5,
                           positive_margin: float = 0.0,
                           other: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-                          other_margin: float | None = None) -> ContrastiveTerms:
+                          other_margin: float | None = None, compiled: bool = False) -> ContrastiveTerms:
     """Positive term ``max(0, d - m_p)^2 / 2`` and negative term ``max(0, m - d)^2 / 2``, ``d = ||f1 - f2||``.
 
     With ``m_p = 0`` (the paper's eq. 7) the positive term is ``d^2 / 2``.
@@ -86,6 +87,7 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
             other_valid (B, P, M))``, paired with ``p1`` of the same row and pooled with the mined ones
             (:func:`other_image_negatives`).
         other_margin: the margin of those negatives (None: ``margin``).
+        compiled: the negatives' hinge through ``torch.compile`` (:class:`~.compiled.CompiledOrEager`).
     Returns:
         :class:`ContrastiveTerms` (sums are over valid pairs; counts as float tensors).
     """
@@ -103,12 +105,12 @@ def pixelwise_contrastive(f_src: torch.Tensor, f_tgt: torch.Tensor, src_pix: tor
     else:
         # 0.5 d^2 straight from the squared norm: no sqrt, so no infinite gradient at d = 0.
         pos_terms = 0.5 * d2_pos
-    neg_sum, n_neg = _negative_sums(f1, fn, neg_w, margin)
+    neg_sum, n_neg = _NEGATIVE_SUMS(f1, fn, neg_w, margin, compiled=compiled)
     if other is not None:
         f_other, other_pix, other_valid = other
-        o_sum, o_n = _negative_sums(f1, _features_at(f_other, other_pix),
+        o_sum, o_n = _NEGATIVE_SUMS(f1, _features_at(f_other, other_pix),
                                     (other_valid & pos_valid[:, :, None]).to(f1.dtype),
-                                    margin if other_margin is None else other_margin)
+                                    margin if other_margin is None else other_margin, compiled=compiled)
         neg_sum, n_neg = neg_sum + o_sum, n_neg + o_n
     return ContrastiveTerms(pos_sum=(pos_terms * pos_w).sum(), neg_sum=neg_sum, n_pos=pos_w.sum(), n_neg=n_neg)
 
@@ -119,6 +121,10 @@ def _negative_sums(f1: torch.Tensor, fn: torch.Tensor, weight: torch.Tensor, mar
     negatives, and the pairs' count."""
     d_neg = ((f1 - fn) ** 2).sum(dim=-1).clamp(min=1e-12).sqrt()
     return (0.5 * (margin - d_neg).clamp(min=0.0) ** 2 * weight).sum(), weight.sum()
+
+
+# Every anchor's negatives: a chain of elementwise passes over (B, P, N, n) tensors, memory-bound in eager mode.
+_NEGATIVE_SUMS = CompiledOrEager(_negative_sums, "the contrastive hinge")
 
 
 def other_image_negatives(f_src: torch.Tensor, src_pix: torch.Tensor, n: int, radius: float,

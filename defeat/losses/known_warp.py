@@ -100,7 +100,8 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
                            n_negatives: int, margin: float, mining: str, local_radius: tuple[float, float],
                            global_min_dist: float, generator: torch.Generator | None,
                            positive_margin: float = 0.0, fill: str = "zeros",
-                           other_negatives: int = 0, other_margin: float | None = None) -> ContrastiveTerms:
+                           other_negatives: int = 0, other_margin: float | None = None,
+                           compiled: bool = False) -> ContrastiveTerms:
     """Eq. 7-8 between features of frames and of their warped views.
 
     Args:
@@ -113,6 +114,7 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
         other_negatives: per positive, this many more negatives in another frame of the batch near the
             source pixel (:func:`defeat.losses.contrastive.other_image_negatives`, within the local radius),
             with the margin ``other_margin`` (None: ``margin``).
+        compiled: the negatives' hinge through ``torch.compile`` (as :func:`pixelwise_contrastive`).
     Returns:
         the positive and negative sums and counts.
     """
@@ -128,4 +130,4 @@ def known_warp_contrastive(f_src: torch.Tensor, f_warp: torch.Tensor, M: torch.T
         neg_valid = neg_valid & shows_frame(M, neg_pix, H, W)
     other = other_image_negatives(f_src, src_pix, other_negatives, local_radius[1], generator)
     return pixelwise_contrastive(f_src, f_warp, src_pix, tgt_pix, pos_valid, neg_pix, neg_valid, margin,
-                                 positive_margin, other, other_margin)
+                                 positive_margin, other, other_margin, compiled)

@@ -143,7 +143,7 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
             neg_pix, neg_valid = _with_same_pixel(neg_pix, neg_valid, src_pix, tgt_pix, cfg.local_radius[0])
         other = other_image_negatives(f_t, src_pix, cfg.other_image_negatives, cfg.local_radius[1], generator)
         t = pixelwise_contrastive(f_t, feats[k], src_pix, tgt_pix, pos_valid, neg_pix, neg_valid,
-                                  cfg.margin, cfg.positive_margin, other, cfg.other_image_margin)
+                                  cfg.margin, cfg.positive_margin, other, cfg.other_image_margin, cfg.compile)
         sums = sums + torch.stack([t.pos_sum, t.neg_sum, t.n_pos, t.n_neg])
     return sums[0] / sums[2].clamp(min=1) + sums[1] / sums[3].clamp(min=1)
 

@@ -1,11 +1,9 @@
 """The warp error Psi of eq. 11, shared by the photometric (eq. 12) and feature (eq. 13) losses."""
 from __future__ import annotations
 
-import functools
-import warnings
-
 import torch
 
+from .compiled import CompiledOrEager
 from .ssim import ssim
 
 
@@ -25,29 +23,10 @@ def psi(a: torch.Tensor, b: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
     return alpha * dssim + (1.0 - alpha) * l1
 
 
-_eager_only = False
-
-
-@functools.lru_cache(maxsize=1)
-def _compiled_psi():
-    return torch.compile(psi, dynamic=False)
+_PSI = CompiledOrEager(psi, "the warp error")
 
 
 def warp_error(a: torch.Tensor, b: torch.Tensor, alpha: float = 0.85, compiled: bool = False) -> torch.Tensor:
-    """:func:`psi`, optionally through ``torch.compile``.
-
-    Psi is a chain of a dozen elementwise operations around five window means, memory-bound in eager
-    mode; compiled, they fuse into a few kernels. The first call of each input shape compiles (seconds);
-    where compilation is unavailable (no C++ compiler, an unsupported backend) a warning is printed once
-    and the eager function is used from then on, with the same values up to float rounding.
-    """
-    global _eager_only
-    if not compiled or _eager_only:
-        return psi(a, b, alpha)
-    try:
-        return _compiled_psi()(a, b, alpha)
-    except Exception as exc:  # torch._dynamo / inductor raise many types; any of them means "run eager"
-        _eager_only = True
-        warnings.warn(f"torch.compile of the warp error failed ({type(exc).__name__}: {exc}); using eager mode",
-                      RuntimeWarning, stacklevel=2)
-        return psi(a, b, alpha)
+    """:func:`psi`, optionally through ``torch.compile`` (:class:`~.compiled.CompiledOrEager`): Psi is a chain
+    of a dozen elementwise operations around five window means."""
+    return _PSI(a, b, alpha, compiled=compiled)

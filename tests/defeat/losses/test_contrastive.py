@@ -252,3 +252,34 @@ def test_integer_lookup_equals_a_loop_and_bilinear_sampling_with_its_gradient():
     assert torch.autograd.gradcheck(lambda f: _features_at(f, pix), (feats,))
     with pytest.raises(ValueError, match="inside"):
         _features_at(feats, pix + torch.tensor([W, 0]))
+
+
+def test_compiled_hinge_matches_eager_in_value_and_gradient():
+    """pixelwise_contrastive(compiled=True) fuses the negatives' hinge; the terms and their gradients must be
+    those of the eager computation up to float rounding (mined and other-image negatives both)."""
+    from defeat.losses.contrastive import other_image_negatives
+
+    g = torch.Generator().manual_seed(5)
+    B, n, H, W, P, N = 2, 8, 12, 20, 30, 6
+
+    def terms(compiled: bool):
+        gen = torch.Generator().manual_seed(9)
+        f_src = torch.nn.functional.normalize(torch.randn(B, n, H, W, generator=g.manual_seed(1)), dim=1)
+        f_tgt = torch.nn.functional.normalize(torch.randn(B, n, H, W, generator=g.manual_seed(2)), dim=1)
+        f_src.requires_grad_(), f_tgt.requires_grad_()
+        src = torch.stack([torch.randint(0, W, (B, P), generator=gen), torch.randint(0, H, (B, P), generator=gen)], -1)
+        tgt = src.float() + torch.rand(B, P, 2, generator=gen)
+        neg = torch.stack([torch.randint(0, W, (B, P, N), generator=gen),
+                           torch.randint(0, H, (B, P, N), generator=gen)], -1)
+        other = other_image_negatives(f_src, src, 5, 6.0, gen)
+        t = pixelwise_contrastive(f_src, f_tgt, src, tgt, torch.ones(B, P, dtype=torch.bool), neg,
+                                  torch.rand(B, P, N, generator=gen) > 0.2, 1.2, 0.1, other, 0.9,
+                                  compiled=compiled)
+        return (t.pos_sum, t.neg_sum, t.n_neg), torch.autograd.grad(t.loss, (f_src, f_tgt))
+
+    (v_e, g_e), (v_c, g_c) = terms(False), terms(True)
+    for a, b in zip(v_e, v_c):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(g_e, g_c):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-7)
+    assert v_e[1] > 0  # the margin of 1.2 leaves negatives inside it: the hinge is exercised

@@ -50,14 +50,15 @@ def test_warp_error_falls_back_to_eager_when_compilation_fails(monkeypatch):
     import pytest
 
     from defeat.losses import photometric
+    from defeat.losses.compiled import CompiledOrEager
 
-    def broken():
+    def broken(self):
         raise RuntimeError("no compiler here")
 
-    monkeypatch.setattr(photometric, "_compiled_psi", broken)
-    monkeypatch.setattr(photometric, "_eager_only", False)
+    monkeypatch.setattr(photometric, "_PSI", CompiledOrEager(photometric.psi, "the warp error"))
+    monkeypatch.setattr(CompiledOrEager, "compile", broken)
     a, b = torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8)
     with pytest.warns(RuntimeWarning, match="no compiler here"):
         out = photometric.warp_error(a, b, 0.85, compiled=True)
     assert torch.equal(out, photometric.psi(a, b, 0.85))
-    assert photometric._eager_only   # later calls go straight to eager
+    assert photometric._PSI.eager_only   # later calls go straight to eager
