@@ -129,7 +129,7 @@ class LossConfig:
     # ones as light sources (defeat.data.night_style): by night the brightness order of materials changes and
     # windows light up; self-supervised (clusters of the frame's own colours).
     known_warp_materials: float = 0.0
-    compile: bool = False               # torch.compile the warp error Psi (needs a C++ compiler; eager if it fails)
+    compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 
 @dataclass(frozen=True)

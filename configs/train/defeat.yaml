@@ -72,7 +72,7 @@ loss:
   # usual layout) matches there. Without them the positional share rose again from the first steps even with the
   # local branch (docs/experiments.md, "Negatives in another image"). Not the official code's.
   other_image_negatives: 15
-  compile: true             # fuses the warp error's elementwise chain (falls back to eager without a compiler)
+  compile: true             # fuses Psi's and the contrastive hinge's elementwise chains (eager without a compiler)
 train:
   batch_size: 4
   lr: 2.0e-4
