@@ -173,7 +173,7 @@ def _write_into(tmp: Path, out: Path, seq, res, cfg: dict, frontend: str, checkp
                   "working_size": list(res.working_size), "checkpoint_sha256": checkpoint_sha256 or checkpoint_digest(checkpoint)})
     paths["session"] = tmp / ses.JSON
     if make_map:
-        paths.update(_write_map(tmp, res, cfg, frontend))
+        paths.update(_write_map(tmp, res, cfg, frontend, metrics))
     if recording:
         from .io.recording import write_recording
 
@@ -224,15 +224,21 @@ def _score(seq, res, check: dict, frontend: str, metrics: dict, paths: dict, plo
                             + ("" if check["valid"] else " - INVALID RUN"))
 
 
-def _write_map(tmp: Path, res, cfg: dict, frontend: str) -> dict:
-    """The fused keyframe map's files in ``tmp`` ({} for a front end without learned depth)."""
+def _write_map(tmp: Path, res, cfg: dict, frontend: str, metrics: dict) -> dict:
+    """The fused keyframe map's files in ``tmp`` ({} for a front end without learned depth, or when fusion gives
+    no surface: then ``metrics["map"]`` says why and the run's other outputs are written all the same)."""
     if all(kf.feats.depth is None for kf in res.keyframes):
         log.warning("--map: the %s front end has no learned depth (no checkpoint); no map written", frontend)
         return {}
     from .io import mapping
 
     mc = cfg["mapping"]
-    mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
+    try:
+        mesh, pcd = mapping.fuse_keyframes(res.keyframes, res.kf_poses, mc["voxel"], mc["trunc"], mc["max_depth"])
+    except mapping.EmptyMapError as exc:
+        log.warning("--map: %s. No map written; the trajectory and metrics are.", exc)
+        metrics["map"] = {"error": str(exc)}
+        return {}
     return {f"map_{k}": v for k, v in mapping.save_map(tmp, mesh, pcd).items()}
 
 

@@ -17,6 +17,10 @@ from slam.types import Keyframe
 log = logging.getLogger(__name__)
 
 
+class EmptyMapError(ValueError):
+    """The keyframes fused into nothing: their depths are out of scale with the voxel (see the message)."""
+
+
 def _preload_libusb() -> None:
     # open3d links libusb-1.0.so.0, which minimal systems lack; the libusb-package wheel ships it.
     try:
@@ -89,9 +93,24 @@ def fuse_keyframes(keyframes: list[Keyframe], poses: dict[int, np.ndarray], voxe
         extrinsic = np.linalg.inv(np.asarray(poses[kf.kf_id], dtype=np.float64))  # T_cam_world
         vol.integrate(_rgbd(kf, max_depth), _intrinsic(kf.K, h, w), extrinsic)
     mesh = vol.extract_triangle_mesh()
+    if len(mesh.vertices) == 0:
+        raise EmptyMapError(_empty_map_message(fusable, voxel, trunc, max_depth))
     mesh.compute_vertex_normals()
     pcd = vol.extract_point_cloud().voxel_down_sample(float(voxel))
     return mesh, pcd
+
+
+def _empty_map_message(keyframes: list[Keyframe], voxel: float, trunc: float, max_depth: float) -> str:
+    """Why fusion gave no surface, with the keyframe depths' median: learned depth is in the model's own units,
+    which may be far from the voxel's."""
+    z = np.concatenate([np.asarray(kf.feats.depth, np.float64).ravel() for kf in keyframes])
+    z = z[np.isfinite(z) & (z > 0)]
+    if z.size == 0:
+        return "the fused map is empty: no keyframe depth is finite and positive"
+    med = float(np.median(z))
+    return (f"the fused map is empty: the {len(keyframes)} keyframes' depths (median {med:.3g}, in the depth map's "
+            f"own units) do not fit voxel {voxel:g}, truncation {trunc:g} and max depth {max_depth:g}; "
+            f"try --set mapping.voxel={med / 50:.3g} mapping.max_depth={med * 3:.3g}")
 
 
 def save_map(out_dir: Path, mesh: o3d.geometry.TriangleMesh, pcd: o3d.geometry.PointCloud,

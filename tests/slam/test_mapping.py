@@ -124,3 +124,48 @@ def test_fuse_errors(fused):
                          image=np.zeros((H, W, 3), np.uint8), K=K)]
     with pytest.raises(ValueError, match="nothing to fuse"):
         fuse_keyframes(no_depth, {0: np.eye(4)}, voxel=VOXEL)
+
+
+def _shrunk(kfs, poses, s: float):
+    """The same room and cameras at ``s`` times the size (a model's depth in units far from metres)."""
+    out, shrunk_poses = [], []
+    for kf, T in zip(kfs, poses):
+        Ts = T.copy()
+        Ts[:3, 3] *= s
+        feats = FrameFeatures(np.zeros((0, 2)), np.zeros((0, 8), np.float32), depth=kf.feats.depth * s)
+        out.append(Keyframe(kf_id=kf.kf_id, frame_index=kf.frame_index, session="", T_world_cam=Ts, feats=feats,
+                            image=kf.image, K=K))
+        shrunk_poses.append(Ts)
+    return out, shrunk_poses
+
+
+def test_an_empty_map_names_the_depth_scale_and_a_voxel_that_works(fused):
+    import re
+
+    from slam.io.mapping import EmptyMapError
+
+    scene, kfs, poses, _, _ = fused
+    s = 1.0 / 400.0
+    small, small_poses = _shrunk(kfs, poses, s)
+    with pytest.raises(EmptyMapError, match="median") as exc:
+        fuse_keyframes(small, {i: T for i, T in enumerate(small_poses)}, voxel=VOXEL, max_depth=10.0)
+    hint = dict(re.findall(r"mapping\.(\w+)=([0-9.e+-]+)", str(exc.value)))
+    voxel, max_depth = float(hint["voxel"]), float(hint["max_depth"])
+    _, pcd = fuse_keyframes(small, {i: T for i, T in enumerate(small_poses)}, voxel=voxel, max_depth=max_depth)
+    pts = np.asarray(pcd.points, np.float32) / s   # back in the room's metres
+    dist = scene.compute_distance(o3d.core.Tensor(pts)).numpy()
+    assert len(pts) > 1000 and np.percentile(dist, 99) < 2 * voxel / s
+
+
+def test_an_empty_map_costs_the_run_its_map_only(fused):
+    from types import SimpleNamespace
+
+    from slam.run import _write_map
+
+    _, kfs, poses, _, _ = fused
+    small, small_poses = _shrunk(kfs, poses, 1.0 / 400.0)
+    res = SimpleNamespace(keyframes=small, kf_poses={i: T for i, T in enumerate(small_poses)})
+    metrics: dict = {}
+    cfg = {"mapping": {"voxel": VOXEL, "trunc": None, "max_depth": 10.0}}
+    assert _write_map(None, res, cfg, "defeat", metrics) == {}
+    assert "the fused map is empty" in metrics["map"]["error"]
