@@ -90,6 +90,10 @@ class LossConfig:
     feat_warp_warmup: int = 0           # steps before the feature-warp loss trains depth and pose
     feat_warp_trains_features: bool = True  # False: L_F's gradient reaches DispNet and PoseNet, not FeatNet
     feat_warp_trains_depth: bool = True     # False: L_F's gradient reaches PoseNet (and FeatNet), not DispNet
+    # What L_F compares: the descriptor (the paper), or FeatNet's full-resolution local branch alone, unit-normalised
+    # (needs model.feat_local). Why: at the model's own depth the context path's layout code is lowest at a shorter
+    # translation than the true one, and pulls the pose that way; the local branch does not (docs/experiments.md).
+    feat_warp_input: Literal["descriptor", "local"] = "descriptor"
     # Video positives also get the *same pixel* of the support frame as a negative where the implied flow
     # is at least local_radius[0] px: the one place a code of pixel position puts the match (not the paper's).
     same_pixel_negative: bool = False
@@ -215,6 +219,9 @@ def validate(cfg: dict) -> dict:
     if out["loss"]["other_image_margin"] is not None and not out["loss"]["other_image_margin"] > 0:
         raise ConfigError(f"config key 'loss.other_image_margin' must be > 0 (or null: loss.margin), "
                           f"got {out['loss']['other_image_margin']}")
+    if out["loss"]["feat_warp_input"] == "local" and not (out["model"]["use_features"] and out["model"]["feat_local"]):
+        raise ConfigError("config key 'loss.feat_warp_input: local' warps FeatNet's local branch: it needs "
+                          "model.use_features=true and model.feat_local=true")
     xd = out["cross_domain"]
     if xd["weight"] < 0 or (xd["weight"] > 0 and not xd["runs"]):
         raise ConfigError("config key 'cross_domain.weight' must be >= 0, and > 0 needs cross_domain.runs")

@@ -97,7 +97,7 @@ class DeFeatModel(nn.Module):
         dst = torch.cat([inputs[0], inputs[1]])
         T = self.pose(src, dst)
         poses = {-1: invert_transform(T[:B]), 1: T[B:]}
-        feats, warped = None, None
+        feats, warped, warp_feats = None, None, None
         lc = self.loss_cfg
         known = self.use_features and lc.known_warp_weight > 0
         if self.use_features:
@@ -107,11 +107,14 @@ class DeFeatModel(nn.Module):
                 depth = disp_to_depth(disps[0], lc.min_depth, lc.max_depth)[1] if lc.known_warp_depth_falloff else None
                 M, views = self.warped_views(images[:, 1], generator, depth)
                 stack = torch.cat([stack, views])
-            f = self.nets["feat"](stack)
+            f, local = self.nets["feat"].forward_parts(stack)
             feats = {k: f[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
+            if lc.feat_warp_input == "local":
+                warp_feats = {k: local[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
             warped = f[3 * B:]
         scale = 1.0 if step is None or step >= lc.feat_warp_warmup else 0.0
-        out = defeat_objective(frames, disps, poses, K, feats, lc, generator=generator, feat_warp_scale=scale)
+        out = defeat_objective(frames, disps, poses, K, feats, lc, generator=generator, feat_warp_scale=scale,
+                               warp_feats=warp_feats)
         if known:
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,

@@ -152,7 +152,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
                      poses: dict[int, torch.Tensor], K: torch.Tensor,
                      feats: dict[int, torch.Tensor] | None, cfg: LossConfig,
                      generator: torch.Generator | None = None,
-                     feat_warp_scale: float = 1.0) -> dict[str, torch.Tensor]:
+                     feat_warp_scale: float = 1.0,
+                     warp_feats: dict[int, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """Total DeFeat-Net loss for one batch (see the module docstring for the fine print).
 
     Args:
@@ -166,6 +167,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
             (torch's global RNG when None).
         feat_warp_scale: multiplies ``feat_warp_weight`` (the trainer's warm-up: 0 until FeatNet has
             learned something worth warping; the reported "feat_warp" stays unweighted).
+        warp_feats: {-1, 0, 1} -> (B, m, H, W) maps for L_F in place of ``feats`` (``loss.feat_warp_input``),
+            or None: L_F compares ``feats``.
     Returns:
         "loss" (weighted total), "photo", "smooth" (lambda applied), "feat_warp", "contrastive"
         (unweighted; zeros when features are off) and "automask_frac"; all scalars.
@@ -201,7 +204,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     if cfg.use_features:
         # feat_warp_trains_features False: L_F steers depth and pose only; the descriptors it compares are
         # shaped by the contrastive terms alone (through L_F they drift towards smooth, positional codes)
-        fw = feats if cfg.feat_warp_trains_features else {k: f.detach() for k, f in feats.items()}
+        fw = feats if warp_feats is None else warp_feats
+        fw = fw if cfg.feat_warp_trains_features else {k: f.detach() for k, f in fw.items()}
         ferrs = _support_errors(fw[0], fw, corr0 if cfg.feat_warp_trains_depth else corr_fw, cfg.alpha, cfg.compile)
         ferr = _select(ferrs, index0)
         out["feat_warp"] = (ferr * mask0).sum() / ferr.numel()

@@ -179,6 +179,11 @@ class FeatNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) image in [0, 1], H, W >= 16 -> (B, n, H, W) descriptors with unit L2 norm per pixel."""
+        return self.forward_parts(x)[0]
+
+    def forward_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`forward`'s descriptors and the local branch's output alone, unit-normalised ((B, n, H, W);
+        None without the branch)."""
         # Reflection padding of the dilated 3x3 convolutions at 1/4 resolution needs maps of >= 3 pixels.
         check_image(x, "FeatNet input", multiple=1, min_size=16)
         skip = self.first_conv(x)                        # (B, w, H/2, W/2)
@@ -191,10 +196,11 @@ class FeatNet(nn.Module):
         else:
             out = self.last_conv(_upsample_like(fused, skip)) + skip
         out = self.feature_conv(_upsample_like(out, x))
-        if self.local is not None:
-            local = self.local(self.local_input(x))
-            if self.local_mix > 0:
-                out = unit_channels(out) + self.local_mix * unit_channels(local)
-            else:
-                out = out + local
-        return unit_channels(out)
+        if self.local is None:
+            return unit_channels(out), None
+        local = self.local(self.local_input(x))
+        if self.local_mix > 0:
+            out = unit_channels(out) + self.local_mix * unit_channels(local)
+        else:
+            out = out + local
+        return unit_channels(out), unit_channels(local)

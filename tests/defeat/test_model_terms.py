@@ -129,3 +129,21 @@ def test_posenet_sees_both_pairs_in_temporal_order():
     T = pose_vec_to_mat(aa, t).detach()
     torch.testing.assert_close(captured[1].detach(), T[B:])
     torch.testing.assert_close(captured[-1].detach(), torch.linalg.inv(T[:B]), atol=1e-6, rtol=1e-5)
+
+
+def test_feature_warp_on_the_local_branch_alone():
+    """loss.feat_warp_input=local: L_F compares the branch's unit-normalised output; nothing else changes."""
+    from defeat.config import ConfigError
+
+    images, K = _batch()
+    local = {**SMALL, "feat_local": True}
+    outs = {}
+    for name in ("descriptor", "local"):
+        torch.manual_seed(0)
+        m = DeFeatModel(validate({"model": local, "loss": {"max_positives": 300, "feat_warp_input": name}}))
+        outs[name] = m(images, K, generator=torch.Generator().manual_seed(1))
+    for k in ("photo", "contrastive"):
+        torch.testing.assert_close(outs["local"][k], outs["descriptor"][k])
+    assert outs["local"]["feat_warp"] > 0 and not torch.allclose(outs["local"]["feat_warp"], outs["descriptor"]["feat_warp"])
+    with pytest.raises(ConfigError, match="feat_local"):
+        validate({"model": SMALL, "loss": {"feat_warp_input": "local"}})

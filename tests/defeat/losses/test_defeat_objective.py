@@ -241,3 +241,17 @@ def test_other_image_margin_reaches_the_video_negatives_in_another_image():
     assert torch.equal(contrastive(other_image_negatives=3, other_image_margin=0.5), plain)
     assert contrastive(other_image_negatives=3, other_image_margin=1.9) > plain + 1e-2
     assert torch.equal(contrastive(other_image_margin=1.9), contrastive())
+
+
+def test_feature_warp_can_compare_other_maps_than_the_descriptors():
+    """warp_feats: L_F is the value it has with those maps as the descriptors; the contrastive term still
+    reads the descriptors."""
+    images, disps, aa, tr, K, feats = _random_batch(seed=7)
+    other = {k: F.normalize(torch.randn_like(f), dim=1) for k, f in feats.items()}
+    cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0)
+    run = lambda f, w=None: defeat_objective(images, disps, _poses(aa, tr), K, f, cfg,  # noqa: E731
+                                             torch.Generator().manual_seed(0), warp_feats=w)
+    mixed, plain, swapped = run(feats, other), run(feats), run(other)
+    torch.testing.assert_close(mixed["feat_warp"], swapped["feat_warp"])
+    torch.testing.assert_close(mixed["contrastive"], plain["contrastive"])
+    assert not torch.allclose(mixed["feat_warp"], plain["feat_warp"])

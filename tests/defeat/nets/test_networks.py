@@ -301,3 +301,18 @@ def test_build_networks_passes_feat_fuse_at() -> None:
                                     feat_fuse_at="quarter"))
     assert nets["feat"].fuse_at == "quarter"
     assert build_networks(SMALL)["feat"].fuse_at == "half"
+
+
+def test_featnet_parts_are_the_descriptor_and_the_local_branch_alone() -> None:
+    """forward_parts: the descriptor forward gives, and the branch's output on its own input, unit-normalised."""
+    from defeat.nets.feat_net import local_contrast
+
+    torch.manual_seed(0)
+    net = FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1), local_branch=True).eval()
+    x = _images(2, 32, 48)
+    with torch.no_grad():
+        desc, local = net.forward_parts(x)
+        raw = net.local(local_contrast(x))
+    torch.testing.assert_close(desc, net(x))
+    torch.testing.assert_close(local, raw / raw.norm(dim=1, keepdim=True), atol=1e-5, rtol=1e-5)
+    assert FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1)).eval().forward_parts(x)[1] is None
