@@ -179,11 +179,16 @@ class FeatNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) image in [0, 1], H, W >= 16 -> (B, n, H, W) descriptors with unit L2 norm per pixel."""
-        return self.forward_parts(x)[0]
+        return self._join(*self._paths(x))
 
     def forward_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`forward`'s descriptors and the local branch's output alone, unit-normalised ((B, n, H, W);
         None without the branch)."""
+        context, local = self._paths(x)
+        return self._join(context, local), None if local is None else unit_channels(local)
+
+    def _paths(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The context path's and the local branch's outputs before they join, (B, n, H, W) each (None: no branch)."""
         # Reflection padding of the dilated 3x3 convolutions at 1/4 resolution needs maps of >= 3 pixels.
         check_image(x, "FeatNet input", multiple=1, min_size=16)
         skip = self.first_conv(x)                        # (B, w, H/2, W/2)
@@ -195,12 +200,12 @@ class FeatNet(nn.Module):
             out = _upsample_like(self.last_conv(fused), skip) + skip
         else:
             out = self.last_conv(_upsample_like(fused, skip)) + skip
-        out = self.feature_conv(_upsample_like(out, x))
-        if self.local is None:
-            return unit_channels(out), None
-        local = self.local(self.local_input(x))
+        context = self.feature_conv(_upsample_like(out, x))
+        return context, None if self.local is None else self.local(self.local_input(x))
+
+    def _join(self, context: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
+        if local is None:
+            return unit_channels(context)
         if self.local_mix > 0:
-            out = unit_channels(out) + self.local_mix * unit_channels(local)
-        else:
-            out = out + local
-        return unit_channels(out), unit_channels(local)
+            return unit_channels(unit_channels(context) + self.local_mix * unit_channels(local))
+        return unit_channels(context + local)
