@@ -144,6 +144,7 @@ def test_feature_warp_on_the_local_branch_alone():
         outs[name] = m(images, K, generator=torch.Generator().manual_seed(1))
     for k in ("photo", "contrastive"):
         torch.testing.assert_close(outs["local"][k], outs["descriptor"][k])
-    assert outs["local"]["feat_warp"] > 0 and not torch.allclose(outs["local"]["feat_warp"], outs["descriptor"]["feat_warp"])
+    assert outs["local"]["feat_warp"] > 0
+    assert not torch.allclose(outs["local"]["feat_warp"], outs["descriptor"]["feat_warp"])
     with pytest.raises(ConfigError, match="feat_local"):
         validate({"model": SMALL, "loss": {"feat_warp_input": "local"}})
