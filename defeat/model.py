@@ -107,10 +107,12 @@ class DeFeatModel(nn.Module):
                 depth = disp_to_depth(disps[0], lc.min_depth, lc.max_depth)[1] if lc.known_warp_depth_falloff else None
                 M, views = self.warped_views(images[:, 1], generator, depth)
                 stack = torch.cat([stack, views])
-            f, local = self.nets["feat"].forward_parts(stack)
-            feats = {k: f[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
-            if lc.feat_warp_input == "local":
-                warp_feats = {k: local[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
+            if lc.feat_warp_input == "local":  # the branch's own normalisation only where L_F reads it
+                f, local = self.nets["feat"].forward_parts(stack)
+                warp_feats = _by_frame(local, B)
+            else:
+                f = self.nets["feat"](stack)
+            feats = _by_frame(f, B)
             warped = f[3 * B:]
         scale = 1.0 if step is None or step >= lc.feat_warp_warmup else 0.0
         out = defeat_objective(frames, disps, poses, K, feats, lc, generator=generator, feat_warp_scale=scale,
@@ -160,3 +162,8 @@ class DeFeatModel(nn.Module):
         terms = cross_domain_contrastive(f[:B], f[B:], pix, valid, c["max_positives"], lc.n_negatives, c["margin"],
                                          lc.mining, lc.local_radius, lc.global_min_dist, generator)
         return terms.loss
+
+
+def _by_frame(t: torch.Tensor, B: int) -> dict[int, torch.Tensor]:
+    """The first 3B rows of a batched network output, frame-major (B, 3, ...), as {-1, 0, 1} -> (B, ...)."""
+    return {k: t[: 3 * B].unflatten(0, (B, 3))[:, i] for i, k in enumerate((-1, 0, 1))}
