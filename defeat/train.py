@@ -152,10 +152,26 @@ class Trainer:
         load_model_state(self.module, ck["model"], path)
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
+        self.follow_config_schedule()
         self.step = ck["step"]
         self.bad_steps = int(ck["extra"].get("bad_steps", 0))
         # a state packed without Adam's moments restarts them here
         self.moments_since = self.step if not self.opt.state else int(ck["extra"].get("moments_since", 0))
+
+    def follow_config_schedule(self) -> None:
+        """Make a resumed schedule the config's: ``--set train.lr=...`` (or ``lr_decay_steps``, ``lr_decay``) on
+        ``--resume`` takes effect from the resumed step, as if the run had had it from the start. A schedule equal
+        to the saved one is left exactly as saved, so an unchanged resume stays bit-exact."""
+        t, sched = self.cfg["train"], self.sched
+        step_size = t["lr_decay_steps"] or 10**12
+        base = [t["lr"]] * len(self.opt.param_groups)
+        if (sched.step_size, sched.gamma, list(sched.base_lrs)) == (step_size, t["lr_decay"], base):
+            return
+        sched.step_size, sched.gamma, sched.base_lrs = step_size, t["lr_decay"], base
+        lr = t["lr"] * t["lr_decay"] ** (sched.last_epoch // step_size)
+        for g in self.opt.param_groups:
+            g["lr"], g["initial_lr"] = lr, t["lr"]
+        sched._last_lr = [lr] * len(self.opt.param_groups)
 
     def restart_scale(self) -> float:
         """Factor on the learning rate of this step: the ``train.restart_warmup`` ramp after Adam's moments

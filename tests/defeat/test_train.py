@@ -63,6 +63,19 @@ def test_killed_run_resumes_exactly(straight_run, tmp_path, data_root):
     assert steps == [1, 2, 3, 4]  # the orphaned step-3 line was replaced, not duplicated
 
 
+def test_resume_takes_the_configs_learning_rate_schedule(straight_run, tmp_path, data_root):
+    """--set train.lr_decay_steps / lr_decay on --resume: the lr from the resumed step on is the new schedule's."""
+    out = tmp_path / "decayed"
+    shutil.copytree(straight_run, out)
+    assert main(_args(out, data_root, 7, "train.lr_decay_steps=2", "train.lr_decay=0.5") + ["--resume"]) == 0
+    ck = _state(out / "checkpoints" / "last.pt")
+    lr0 = ck["config"]["train"]["lr"]
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    logged = {r["step"]: r["lr"] for r in rows if r["step"] > 4}
+    assert logged == pytest.approx({5: lr0 * 0.25, 6: lr0 * 0.125, 7: lr0 * 0.125}, rel=1e-12)
+    assert ck["optimizer"]["param_groups"][0]["lr"] == pytest.approx(lr0 * 0.125, rel=1e-12)
+
+
 def test_incompatible_checkpoint_names_the_key(straight_run, tmp_path, data_root, capsys):
     out = tmp_path / "incompat"
     shutil.copytree(straight_run, out)
