@@ -133,6 +133,11 @@ class LossConfig:
     # ones as light sources (defeat.data.night_style): by night the brightness order of materials changes and
     # windows light up; self-supervised (clusters of the frame's own colours).
     known_warp_materials: float = 0.0
+    # Weight of the pose cycle term (defeat.losses.pose_cycle): PoseNet(b, a) should invert PoseNet(a, b). Fed only
+    # the temporal order, PoseNet learned the motion from the look of the scene: a reversed or a mirrored pair got
+    # the same rotation, of the wrong sign (docs/experiments.md, "PoseNet reads the scene"); self-supervised,
+    # 0: off (the paper's objective).
+    pose_cycle_weight: float = 0.0
     compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 
@@ -214,6 +219,8 @@ def validate(cfg: dict) -> dict:
     for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
+    if out["loss"]["pose_cycle_weight"] < 0:
+        raise ConfigError(f"config key 'loss.pose_cycle_weight' must be >= 0, got {out['loss']['pose_cycle_weight']}")
     if out["loss"]["layout_weight"] < 0:
         raise ConfigError(f"config key 'loss.layout_weight' must be >= 0, got {out['loss']['layout_weight']}")
     if out["loss"]["other_image_margin"] is not None and not out["loss"]["other_image_margin"] > 0:

@@ -26,7 +26,8 @@ Writes FILE.json with:
   whole), with each band's share of the scored pixels, so a model that is right in the middle distance and wrong
   up close shows it; ``pose_translation_cos``: cosine between PoseNet's translation for (t, t+1) and the true
   one, mean over the pairs (both at the trained size). A run whose depth and pose never bootstrapped shows Spearman and
-  cosine near 0;
+  cosine near 0; ``pose_rotation_gain`` and ``pose_cycle_ratio`` (:mod:`defeat.pose_scores`): whether PoseNet
+  follows a turn's rotation, and whether a pair read in reverse gets the inverse motion;
 - ``patch_reference``: the same two feature scores of a descriptor nobody trained, the normalised 7x7 grey
   patch (:mod:`defeat.patch_reference`), on the same frames and matches: what plain local appearance reaches;
 - the checkpoint, its config and the package version.
@@ -59,6 +60,7 @@ from .data.sequence import Sequence, scale_intrinsics
 from .geometry import bilinear_sample, correspondence_map, correspondence_map_with_depth, pixel_grid
 from .losses.photometric import psi
 from .patch_reference import PATCH_RADIUS, patch_descriptors, streamed_positional_share
+from .pose_scores import pose_scores
 from .predict import DeFeatPredictor
 
 WARP_SCALES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -293,10 +295,12 @@ def geometry_scores(pred: DeFeatPredictor, images: torch.Tensor, depths: torch.T
     scores = np.array([depth_scores(p, g) for p, g in zip(pd, gd)])
     a, b = zip(*pairs)
     T = pred.relative_pose(images[list(a)], images[list(b)])
+    T_rev = pred.relative_pose(images[list(b)], images[list(a)])
     t, tg = T[:, :3, 3], np.stack([x[:3, 3] for x in T_true])
     cos = (t * tg).sum(1) / np.maximum(np.linalg.norm(t, axis=1) * np.linalg.norm(tg, axis=1), 1e-12)
     return {"depth_spearman": float(scores[:, 0].mean()), "depth_abs_rel": float(scores[:, 1].mean()),
-            "depth_by_range": _by_range(pd, gd), "pose_translation_cos": float(cos.mean())}
+            "depth_by_range": _by_range(pd, gd), "pose_translation_cos": float(cos.mean()),
+            **pose_scores(T, T_rev, np.stack(T_true))}
 
 
 def diagnose(pred: DeFeatPredictor, seq: Sequence, n_frames: int, size: tuple[int, int]) -> dict:

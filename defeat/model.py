@@ -15,6 +15,7 @@ from .geometry import disp_to_depth, invert_transform, pose_vec_to_mat
 from .losses.known_warp import WarpRange, known_warp_contrastive, random_similarity, warp_image
 from .losses.cross_domain import aligned_correspondences, cross_domain_contrastive
 from .losses.layout import layout_penalty
+from .losses.pose_cycle import pose_cycle
 from .losses.objective import LossConfig, defeat_objective
 from .nets import NetConfig, build_networks
 
@@ -95,10 +96,14 @@ class DeFeatModel(nn.Module):
         # and it never learns forward motion (depth and pose then stay degenerate).
         src = torch.cat([inputs[-1], inputs[0]])
         dst = torch.cat([inputs[0], inputs[1]])
+        lc = self.loss_cfg
         T = self.pose(src, dst)
         poses = {-1: invert_transform(T[:B]), 1: T[B:]}
+        cycle = None
+        if lc.pose_cycle_weight > 0:
+            net = self.nets["pose"]
+            cycle = pose_cycle(T, self.pose(dst, src), net.rot_scale, net.trans_scale)
         feats, warped, warp_feats = None, None, None
-        lc = self.loss_cfg
         known = self.use_features and lc.known_warp_weight > 0
         if self.use_features:
             # One FeatNet call over all 3B frames (eq. 3), and the B warped views of the targets.
@@ -126,6 +131,9 @@ class DeFeatModel(nn.Module):
         if self.use_features and lc.layout_weight > 0 and B > 1:
             out["layout"] = layout_penalty(feats[0])
             out["loss"] = out["loss"] + lc.layout_weight * out["layout"]
+        if cycle is not None:
+            out["pose_cycle"] = cycle
+            out["loss"] = out["loss"] + lc.pose_cycle_weight * cycle
         if cross is not None:
             out["cross_domain"] = self.cross_domain(cross, generator)
             out["loss"] = out["loss"] + self.cross_cfg["weight"] * out["cross_domain"]

@@ -126,6 +126,8 @@ def profile_training(model: DeFeatModel, cfg: dict, size: tuple[int, int], batch
     def bare_fwd_bwd():
         model.zero_grad(set_to_none=True)
         total = _output_sum(model.nets["disp"](centre)) + _output_sum(model.nets["pose"](src, dst))
+        if model.loss_cfg.pose_cycle_weight > 0:  # the pairs once more, in reverse
+            total = total + _output_sum(model.nets["pose"](dst, src))
         if model.use_features:
             total = total + _output_sum(model.nets["feat"](feat_in))
         total.backward()

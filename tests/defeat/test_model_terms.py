@@ -148,3 +148,15 @@ def test_feature_warp_on_the_local_branch_alone():
     assert not torch.allclose(outs["local"]["feat_warp"], outs["descriptor"]["feat_warp"])
     with pytest.raises(ConfigError, match="feat_local"):
         validate({"model": SMALL, "loss": {"feat_warp_input": "local"}})
+
+
+def test_pose_cycle_term_is_added_and_trains_posenet_alone():
+    images, K = _batch()
+    m = _model(pose_cycle_weight=0.01)
+    out = m(images, K, generator=torch.Generator().manual_seed(1))
+    rest = out["photo"] + out["smooth"] + out["feat_warp"] + out["contrastive"]
+    assert out["pose_cycle"] > 0
+    assert out["loss"].item() == pytest.approx((rest + 0.01 * out["pose_cycle"]).item(), rel=1e-6)
+    out["pose_cycle"].backward()
+    assert sum(p.grad.abs().sum() for p in m.nets["pose"].parameters() if p.grad is not None) > 0
+    assert all(p.grad is None for name in ("disp", "feat") for p in m.nets[name].parameters())
