@@ -138,6 +138,12 @@ class LossConfig:
     # the same rotation, of the wrong sign (docs/experiments.md, "PoseNet reads the scene"); self-supervised,
     # 0: off (the paper's objective).
     pose_cycle_weight: float = 0.0
+    # Weight of an unmasked photometric term for PoseNet alone: min-reprojection error over every pixel (no automask),
+    # warped through a detached depth. On a badly posed pair every pixel is worse warped than not, so the automask
+    # drops them all and the gradient that would correct the pose with them; the training loss is flat from a turn's
+    # wrong rotation to half way to the right one (docs/experiments.md, "the automask hides a wrong turn");
+    # self-supervised, 0: off (the paper's objective).
+    pose_unmasked_weight: float = 0.0
     compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 
@@ -219,8 +225,9 @@ def validate(cfg: dict) -> dict:
     for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
-    if out["loss"]["pose_cycle_weight"] < 0:
-        raise ConfigError(f"config key 'loss.pose_cycle_weight' must be >= 0, got {out['loss']['pose_cycle_weight']}")
+    for key in ("pose_cycle_weight", "pose_unmasked_weight"):
+        if out["loss"][key] < 0:
+            raise ConfigError(f"config key 'loss.{key}' must be >= 0, got {out['loss'][key]}")
     if out["loss"]["layout_weight"] < 0:
         raise ConfigError(f"config key 'loss.layout_weight' must be >= 0, got {out['loss']['layout_weight']}")
     if out["loss"]["other_image_margin"] is not None and not out["loss"]["other_image_margin"] > 0:

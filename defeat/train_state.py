@@ -10,7 +10,8 @@
 ``grow`` continues a run with networks that have more parts (``--set model.feat_local=true``) or a wider
 descriptor (``--set model.feat_dims=32``: FeatNet's last projections keep their trained rows): every trained
 weight and its Adam moments as they were, the new parameters at their initialisation (drawn with the run's
-seed), the step and schedule unchanged.
+seed), the step and schedule unchanged. A new PoseNet output factor (``--set model.pose_rot_scale=0.1``) keeps
+what PoseNet predicts and changes how fast Adam moves it.
 
 ``ablate`` branches the "no feat" ablation off the full model: the same checkpoint without FeatNet (its
 weights and Adam moments), ``model.use_features`` false. Until ``loss.feat_warp_warmup`` no feature term
@@ -169,7 +170,39 @@ def grown(ck: dict, model_keys: dict) -> dict:
         if name in widened and j in optimizer["state"]:
             optimizer["state"][j] = {m: _pad_rows(t, widened[name]) if m in MOMENTS else t
                                      for m, t in optimizer["state"][j].items()}
+    _rescale_pose_output(state, optimizer, new, cfg["model"], config["model"])
     return {**ck, "config": config, "model": state, "optimizer": optimizer}
+
+
+# PoseNet's last layer: rows 0:3 give the rotation (times model.pose_rot_scale), rows 3:6 the translation.
+POSE_OUT = {"pose_rot_scale": slice(0, 3), "pose_trans_scale": slice(3, 6)}
+POSE_LAYER = "nets.pose.decoder.3."
+
+
+def _rescale_pose_output(state: dict, optimizer: dict, names: list[str], old: dict, new: dict) -> None:
+    """A changed PoseNet output factor keeps the trained network's output: its rows of the last layer are divided
+    by the factor's change r, and their Adam moments multiplied by r (exp_avg) and r^2 (exp_avg_sq), the gradient's
+    own change. Adam's steps, the same in the weights' units, are then r times larger in the output's: the factor
+    sets how fast the pose can move, not what it is."""
+    for key, rows in POSE_OUT.items():
+        r = new[key] / old[key]
+        if r == 1.0:
+            continue
+        for part in ("weight", "bias"):
+            name = POSE_LAYER + part
+            state[name] = _scale_rows(state[name], rows, 1.0 / r)
+            j = names.index(name)
+            moments = optimizer["state"].get(j, {})
+            for m, power in (("exp_avg", 1), ("exp_avg_sq", 2)):
+                if m in moments:
+                    moments[m] = _scale_rows(moments[m], rows, r ** power)
+
+
+def _scale_rows(t: torch.Tensor, rows: slice, factor: float) -> torch.Tensor:
+    """A copy of ``t`` with its rows ``rows`` multiplied by ``factor`` (the checkpoint's own tensors stay as read)."""
+    out = t.clone()
+    out[rows] *= factor
+    return out
 
 
 def _widens(name: str, old: torch.Size, new: torch.Size) -> bool:

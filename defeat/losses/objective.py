@@ -148,6 +148,17 @@ def _contrastive(feats, corr, index, mask, cfg, generator):
     return sums[0] / sums[2].clamp(min=1) + sums[1] / sums[3].clamp(min=1)
 
 
+def pose_unmasked(images: dict[int, torch.Tensor], corr: dict, cfg: LossConfig) -> torch.Tensor:
+    """Mean over every target pixel of the min-reprojection Psi error (``loss.pose_unmasked_weight``): no automask.
+
+    ``corr``: the scale-0 correspondences through a detached depth, so that the term trains the pose only. The
+    automask keeps a pixel only where the warp beats no warp; on a pair whose pose is far off that is almost
+    none, and the masked loss then gives the pose no way back.
+    """
+    errors = _support_errors(images[0], images, corr, cfg.alpha, cfg.compile)
+    return _select(errors, min_reprojection(errors)[1] if cfg.min_reprojection else None).mean()
+
+
 def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
                      poses: dict[int, torch.Tensor], K: torch.Tensor,
                      feats: dict[int, torch.Tensor] | None, cfg: LossConfig,
@@ -171,7 +182,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
             or None: L_F compares ``feats``.
     Returns:
         "loss" (weighted total), "photo", "smooth" (lambda applied), "feat_warp", "contrastive"
-        (unweighted; zeros when features are off) and "automask_frac"; all scalars.
+        (unweighted; zeros when features are off), "automask_frac", and "pose_unmasked" (unweighted) when
+        ``loss.pose_unmasked_weight`` > 0; all scalars.
     """
     _check_inputs(images, disps, poses, K, feats, cfg)
     target = images[0]
@@ -193,7 +205,7 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         smooth.append(edge_aware_smoothness(disp, img_s) / 2 ** s)
         if s == 0:
             corr0, index0, mask0 = corr, index, mask
-            if not cfg.feat_warp_trains_depth:
+            if not cfg.feat_warp_trains_depth or cfg.pose_unmasked_weight > 0:
                 # the same correspondences through a detached depth: L_F's gradient reaches the pose only
                 depth0 = disp_to_depth(disp_full.detach(), cfg.min_depth, cfg.max_depth)[1]
                 corr_fw = {k: correspondence_map(depth0, poses[k], K) for k in SUPPORT}
@@ -212,5 +224,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         out["contrastive"] = _contrastive(feats, corr0, index0, mask0, cfg, generator)
     out["loss"] = (cfg.photo_weight * out["photo"] + out["smooth"]
                    + feat_warp_scale * cfg.feat_warp_weight * out["feat_warp"] + cfg.contrastive_weight * out["contrastive"])
+    if cfg.pose_unmasked_weight > 0:
+        out["pose_unmasked"] = pose_unmasked(images, corr_fw, cfg)
+        out["loss"] = out["loss"] + cfg.pose_unmasked_weight * out["pose_unmasked"]
     out["automask_frac"] = mask0.float().mean().detach()
     return out

@@ -340,6 +340,44 @@ def test_grow_adds_the_local_branch_and_keeps_everything_trained(straight_run, t
                        "--set", "model.feat_width=16"]) == 2
 
 
+def test_grow_to_a_new_pose_factor_keeps_what_posenet_predicts(straight_run, tmp_path, data_root):
+    """grow --set model.pose_rot_scale: PoseNet's rotation and translation are the same (float64 reference:
+    the old network's output), its rotation rows and their Adam moments rescaled by 1/r, r and r^2, every other
+    weight unchanged, and the run resumes."""
+    from defeat.model import DeFeatModel
+    from defeat.train_state import main as state_main
+
+    src = straight_run / "checkpoints" / "last.pt"
+    branch = tmp_path / "rot"
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(branch), "--set", "model.pose_rot_scale=0.1"]) == 0
+    a, b = _state(src), _state(branch / "checkpoints" / "last.pt")
+    r = 0.1 / a["config"]["model"]["pose_rot_scale"]
+    names = [n for n, _ in DeFeatModel(a["config"]).named_parameters()]
+    for part in ("weight", "bias"):
+        k = "nets.pose.decoder.3." + part
+        old, new = a["model"][k].double(), b["model"][k].double()
+        assert torch.allclose(new[:3] * r, old[:3], rtol=1e-6) and torch.equal(new[3:], old[3:])
+        j = names.index(k)
+        for m, power in (("exp_avg", 1), ("exp_avg_sq", 2)):
+            mo, mn = a["optimizer"]["state"][j][m].double(), b["optimizer"]["state"][j][m].double()
+            assert torch.allclose(mn[:3], mo[:3] * r ** power, rtol=1e-6, atol=0) and torch.equal(mn[3:], mo[3:])
+    for k, v in a["model"].items():
+        if not k.startswith("nets.pose.decoder.3."):
+            assert torch.equal(v, b["model"][k]), k
+    nets = []
+    for ck in (a, b):
+        net = DeFeatModel(ck["config"]).double().eval()
+        net.load_state_dict(ck["model"])
+        nets.append(net.nets["pose"])
+    x, y = torch.rand(2, 1, 3, 64, 64, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    with torch.no_grad():
+        (ra, ta), (rb, tb) = nets[0](x, y), nets[1](x, y)
+    assert torch.allclose(ra, rb, rtol=1e-6, atol=1e-12) and torch.allclose(ta, tb, rtol=1e-6, atol=1e-12)
+    assert ra.abs().max() > 0
+    assert main(_args(branch, data_root, 6, "model.pose_rot_scale=0.1") + ["--resume"]) == 0
+    assert _state(branch / "checkpoints" / "last.pt")["step"] == 6
+
+
 def test_grow_widens_the_descriptor_keeping_its_trained_rows(straight_run, tmp_path, data_root):
     """grow --set model.feat_dims: the two last projections keep their trained rows (and moments, the new rows'
     moments zero), every other weight is unchanged, the unnormalised descriptor's old channels are exactly the

@@ -255,3 +255,79 @@ def test_feature_warp_can_compare_other_maps_than_the_descriptors():
     torch.testing.assert_close(mixed["feat_warp"], swapped["feat_warp"])
     torch.testing.assert_close(mixed["contrastive"], plain["contrastive"])
     assert not torch.allclose(mixed["feat_warp"], plain["feat_warp"])
+
+
+def _brute_warp(img: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """float64 reference warp of a (3, H, W) support into the target, one pixel at a time: backproject, transform,
+    project, bilinear with the border clamped."""
+    C, H, W = img.shape
+    out = torch.empty(C, H, W, dtype=torch.float64)
+    Ki, R, t = torch.linalg.inv(K), T[:3, :3], T[:3, 3]
+    for v in range(H):
+        for u in range(W):
+            X = R @ (depth[v, u] * (Ki @ torch.tensor([u, v, 1.0], dtype=torch.float64))) + t
+            x, y = (K[0, 0] * X[0] / X[2] + K[0, 2]).clamp(0, W - 1), (K[1, 1] * X[1] / X[2] + K[1, 2]).clamp(0, H - 1)
+            x0, y0 = min(int(x), W - 2), min(int(y), H - 2)
+            a, b = x - x0, y - y0
+            out[:, v, u] = ((1 - a) * (1 - b) * img[:, y0, x0] + a * (1 - b) * img[:, y0, x0 + 1]
+                            + (1 - a) * b * img[:, y0 + 1, x0] + a * b * img[:, y0 + 1, x0 + 1])
+    return out
+
+
+def test_pose_unmasked_is_the_min_reprojection_error_over_every_pixel():
+    """loss.pose_unmasked_weight: "pose_unmasked" is the mean over all pixels of the smaller Psi error of the two
+    warped supports (float64 brute-force warp), whether or not the automask drops them, and adds to the loss."""
+    from defeat.geometry import disp_to_depth
+    from defeat.losses.photometric import psi
+
+    images, disps, aa, tr, K, _ = _random_batch(B=1, H=8, W=12, seed=6)
+    base = LossConfig(use_features=False, num_scales=1)
+    cfg = LossConfig(use_features=False, num_scales=1, pose_unmasked_weight=0.5)
+    poses = _poses(aa, tr)
+    plain = defeat_objective(images, disps, poses, K, None, base, torch.Generator().manual_seed(0))
+    out = defeat_objective(images, disps, poses, K, None, cfg, torch.Generator().manual_seed(0))
+    depth = disp_to_depth(disps[0].detach().double(), base.min_depth, base.max_depth)[1][0, 0]
+    errs = [psi(images[0].double(), _brute_warp(images[k][0].double(), depth, poses[k][0].detach().double(),
+                                                K[0].double())[None]) for k in (-1, 1)]
+    ref = torch.minimum(*errs).mean()
+    assert out["pose_unmasked"].item() == pytest.approx(ref.item(), rel=1e-4)
+    assert out["automask_frac"] < 1  # the term counts pixels that the automask drops
+    assert out["loss"].item() == pytest.approx((plain["loss"] + 0.5 * out["pose_unmasked"]).item(), rel=1e-6)
+    assert "pose_unmasked" not in plain
+
+
+def test_pose_unmasked_trains_the_pose_only_and_gradchecks():
+    """The term's gradient reaches the pose and not the disparity; gradcheck in float64 against the pose."""
+    images, disps, aa, tr, K, _ = _random_batch(B=1, H=8, W=12, seed=7)
+    cfg = LossConfig(use_features=False, photo_weight=0.0, smooth_weight=0.0, pose_unmasked_weight=1.0,
+                     num_scales=1)
+    out = defeat_objective(images, disps, _poses(aa, tr), K, None, cfg, torch.Generator().manual_seed(0))
+    out["loss"].backward()
+    assert aa.grad.abs().sum() > 0 and tr.grad.abs().sum() > 0
+    assert disps[0].grad is None or disps[0].grad.abs().sum() == 0
+    d64 = {k: v.double() for k, v in images.items()}
+    disp64 = [disps[0].detach().double()]
+
+    def term(a, t):
+        return defeat_objective(d64, disp64, _poses(a, t), K.double(), None, cfg)["pose_unmasked"]
+
+    assert torch.autograd.gradcheck(term, (aa.detach().double().requires_grad_(), tr.detach().double().requires_grad_()))
+
+
+def test_pose_unmasked_sees_a_pose_that_the_automask_hides():
+    """A pose far off (the textured plane's forward motion read as a sideways one): the automask drops most pixels and
+    the masked loss is no lower at the truth's side; the unmasked term is lower half way to the true pose."""
+    images, disps, poses, K = _scene()
+    cfg = LossConfig(use_features=False, pose_unmasked_weight=1.0, num_scales=1)
+
+    def at(alpha):
+        wrong = {}
+        for k in (-1, 1):
+            off = poses[k].clone()
+            off[0, 0, 3] += (1 - alpha) * 0.4 * k
+            wrong[k] = off
+        return defeat_objective(images, disps, wrong, K, None, cfg, torch.Generator().manual_seed(0))
+
+    far, half, right = at(0.0), at(0.5), at(1.0)
+    assert far["automask_frac"] < 0.5 < right["automask_frac"]
+    assert half["pose_unmasked"] < far["pose_unmasked"] and right["pose_unmasked"] < half["pose_unmasked"]
