@@ -177,6 +177,7 @@ def grown(ck: dict, model_keys: dict) -> dict:
 # PoseNet's last layer: rows 0:3 give the rotation (times model.pose_rot_scale), rows 3:6 the translation.
 POSE_OUT = {"pose_rot_scale": slice(0, 3), "pose_trans_scale": slice(3, 6)}
 POSE_LAYER = "nets.pose.decoder.3."
+POWER = {"exp_avg": 1, "exp_avg_sq": 2}  # how each Adam moment scales with the gradient
 
 
 def _rescale_pose_output(state: dict, optimizer: dict, names: list[str], old: dict, new: dict) -> None:
@@ -192,10 +193,9 @@ def _rescale_pose_output(state: dict, optimizer: dict, names: list[str], old: di
             name = POSE_LAYER + part
             state[name] = _scale_rows(state[name], rows, 1.0 / r)
             j = names.index(name)
-            moments = optimizer["state"].get(j, {})
-            for m, power in (("exp_avg", 1), ("exp_avg_sq", 2)):
-                if m in moments:
-                    moments[m] = _scale_rows(moments[m], rows, r ** power)
+            if j in optimizer["state"]:  # a new dict: the checkpoint's own stays as read
+                optimizer["state"][j] = {m: _scale_rows(t, rows, r ** POWER[m]) if m in POWER else t
+                                         for m, t in optimizer["state"][j].items()}
 
 
 def _scale_rows(t: torch.Tensor, rows: slice, factor: float) -> torch.Tensor:
