@@ -144,6 +144,10 @@ class LossConfig:
     # wrong rotation to half way to the right one (docs/experiments.md, "the automask hides a wrong turn");
     # self-supervised, 0: off (the paper's objective).
     pose_unmasked_weight: float = 0.0
+    # False: the automasked photometric loss trains DispNet only (a detached pose), and PoseNet learns from the other
+    # terms (pose_unmasked, pose_cycle, L_F). The automask's pose gradient on a wrong turn points away from the right
+    # rotation (docs/experiments.md, "the automask hides a wrong turn"); True: the paper's objective.
+    photo_trains_pose: bool = True
     compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 

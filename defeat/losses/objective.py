@@ -194,17 +194,24 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         identity = warp_error(target.repeat(n, 1, 1, 1), torch.cat([images[k] for k in SUPPORT]), cfg.alpha, cfg.compile)
         identity = identity.view(n, target.shape[0], H, W).transpose(0, 1)
 
+    # photo_trains_pose False: the automasked loss trains the depth alone; the correspondences of the other terms keep
+    # the pose's gradient (contrastive positives are detached anyway, L_F with a detached depth uses corr_fw)
+    photo_poses = poses if cfg.photo_trains_pose else {k: p.detach() for k, p in poses.items()}
     photo, smooth = [], []
     for s in range(cfg.num_scales):
         disp = disps[s]
         disp_full = disp if disp.shape[-2:] == (H, W) else F.interpolate(
             disp, size=(H, W), mode="bilinear", align_corners=False)
-        p, corr, index, mask = _warp_scale(images, disp_full, poses, K, cfg, identity, generator)
+        p, corr, index, mask = _warp_scale(images, disp_full, photo_poses, K, cfg, identity, generator)
         photo.append(p)
         img_s = target if disp.shape[-2:] == (H, W) else F.interpolate(target, size=disp.shape[-2:], mode="area")
         smooth.append(edge_aware_smoothness(disp, img_s) / 2 ** s)
         if s == 0:
             corr0, index0, mask0 = corr, index, mask
+            corr_lf = corr
+            if cfg.use_features and cfg.feat_warp_trains_depth and not cfg.photo_trains_pose:
+                corr_lf = {k: correspondence_map(disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)[1], poses[k], K)
+                           for k in SUPPORT}
             if not cfg.feat_warp_trains_depth or cfg.pose_unmasked_weight > 0:
                 # the same correspondences through a detached depth: L_F's gradient reaches the pose only
                 depth0 = disp_to_depth(disp_full.detach(), cfg.min_depth, cfg.max_depth)[1]
@@ -218,7 +225,7 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         # shaped by the contrastive terms alone (through L_F they drift towards smooth, positional codes)
         fw = feats if warp_feats is None else warp_feats
         fw = fw if cfg.feat_warp_trains_features else {k: f.detach() for k, f in fw.items()}
-        ferrs = _support_errors(fw[0], fw, corr0 if cfg.feat_warp_trains_depth else corr_fw, cfg.alpha, cfg.compile)
+        ferrs = _support_errors(fw[0], fw, corr_lf if cfg.feat_warp_trains_depth else corr_fw, cfg.alpha, cfg.compile)
         ferr = _select(ferrs, index0)
         out["feat_warp"] = (ferr * mask0).sum() / ferr.numel()
         out["contrastive"] = _contrastive(feats, corr0, index0, mask0, cfg, generator)

@@ -168,6 +168,42 @@ def test_feature_warp_can_leave_depth_to_the_photometric_loss():
     assert on["disp"].abs().sum() > 0 and off["disp"].abs().sum() == 0
 
 
+def _photo_grads(seed: int, **switch) -> dict:
+    """The photometric term alone (no features) and its gradients w.r.t. every disparity scale and the pose."""
+    images, disps, aa, tr, K, _ = _random_batch(seed=seed)
+    cfg = LossConfig(use_features=False, smooth_weight=0.0, **switch)
+    out = defeat_objective(images, disps, _poses(aa, tr), K, None, cfg, torch.Generator().manual_seed(0))
+    out["loss"].backward()
+    zero = lambda g, like: torch.zeros_like(like) if g is None else g.clone()  # noqa: E731
+    return {"value": out["photo"].detach(), "disp": torch.cat([zero(d.grad, d).flatten() for d in disps]),
+            "pose": torch.cat([zero(aa.grad, aa), zero(tr.grad, tr)], 1)}
+
+
+def test_photometric_loss_can_leave_the_pose_to_the_other_terms():
+    """photo_trains_pose=False: the same value and disparity gradient, no pose gradient from the automasked loss;
+    with the unmasked pose term on, the pose's gradient is that term's alone."""
+    on, off = _photo_grads(11), _photo_grads(11, photo_trains_pose=False)
+    torch.testing.assert_close(on["value"], off["value"])
+    assert on["disp"].abs().sum() > 0
+    torch.testing.assert_close(on["disp"], off["disp"])
+    assert on["pose"].abs().sum() > 0 and off["pose"].abs().sum() == 0
+    both = _photo_grads(11, photo_trains_pose=False, pose_unmasked_weight=1.0)
+    alone = _photo_grads(11, photo_weight=0.0, pose_unmasked_weight=1.0)
+    assert alone["pose"].abs().sum() > 0
+    torch.testing.assert_close(both["pose"], alone["pose"])
+    torch.testing.assert_close(both["disp"], off["disp"])
+
+
+@pytest.mark.parametrize("through_depth", [True, False])
+def test_feature_warp_keeps_the_pose_when_the_photometric_loss_leaves_it(through_depth):
+    """photo_trains_pose=False changes nothing of L_F: its value and gradients to disparity, pose and descriptors."""
+    on = _feat_warp_grads(13, feat_warp_trains_depth=through_depth)
+    off = _feat_warp_grads(13, feat_warp_trains_depth=through_depth, photo_trains_pose=False)
+    assert on["pose"].abs().sum() > 0
+    for k in ("value", "disp", "pose", "feats"):
+        torch.testing.assert_close(on[k], off[k])
+
+
 def test_same_pixel_negative_appends_the_source_pixel_where_the_match_moved():
     from defeat.losses.objective import _with_same_pixel
     g = torch.Generator().manual_seed(1)
