@@ -65,6 +65,10 @@ class ModelConfig:
     feat_fuse_at: Literal["half", "quarter"] = "half"
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
+    # "reverse" / "reverse_mirror": PoseNet's output is odd under reversing (and mirroring) the pair by construction
+    # (defeat.nets.pose_net). The trained PoseNet's yaw was an even function of the image's sideways shift: it saw
+    # that the image moved, not which way (docs/experiments.md, "PoseNet cannot tell which way"); "none": the paper's.
+    pose_symmetry: Literal["none", "reverse", "reverse_mirror"] = "none"
     use_features: bool = True
     pretrained: Optional[str] = None
     min_depth: float = 0.1

@@ -28,7 +28,8 @@ def net_config(cfg: dict) -> NetConfig:
                      pose_rot_scale=m["pose_rot_scale"], use_features=m["use_features"],
                      pretrained=m["pretrained"], feat_blocks=tuple(m["feat_blocks"]),
                      feat_local=m["feat_local"], feat_local_input=m["feat_local_input"],
-                     feat_local_mix=m["feat_local_mix"], feat_fuse_at=m["feat_fuse_at"])
+                     feat_local_mix=m["feat_local_mix"], feat_fuse_at=m["feat_fuse_at"],
+                     pose_symmetry=m.get("pose_symmetry", "none"))
 
 
 def loss_config(cfg: dict) -> LossConfig:

@@ -18,6 +18,10 @@ from .layers import check_image, normalise_image, scaled_channels
 from .resnet import ResNetEncoder
 
 SQUEEZE_CHANNELS = 256  # official value for width 64
+SYMMETRIES = ("none", "reverse", "reverse_mirror")
+# Mirroring the image left-right (x -> -x) maps an axis-angle (wx, wy, wz) to (wx, -wy, -wz) (a pseudovector
+# under the reflection) and a translation (tx, ty, tz) to (-tx, ty, tz).
+MIRROR_SIGNS = (1.0, -1.0, -1.0, -1.0, 1.0, 1.0)
 
 
 class PoseNet(nn.Module):
@@ -28,11 +32,19 @@ class PoseNet(nn.Module):
         width: encoder base channels (64 = standard); decoder channels are 256 * width / 64 (at least 16).
         trans_scale: factor on the raw translation output (official code 0.01, paper 0.001).
         rot_scale: factor on the raw axis-angle output (official code and monodepth2: 0.01).
+        symmetry: "none" (the paper's PoseNet); "reverse": the output is half the network's reading of (a, b)
+            minus its reading of (b, a), so that reversing the pair negates the motion by construction;
+            "reverse_mirror": that, averaged with the mirrored pair's output mirrored back, so that a mirrored
+            pair gets the mirrored motion. A reading that does not depend on the order (or on the side) cancels.
+            The negation inverts the rotation exactly and the translation to first order in the rotation.
     """
 
     def __init__(self, num_layers: int = 18, width: int = 64, trans_scale: float = 0.01,
-                 rot_scale: float = 0.01) -> None:
+                 rot_scale: float = 0.01, symmetry: str = "none") -> None:
         super().__init__()
+        if symmetry not in SYMMETRIES:
+            raise ValueError(f"PoseNet symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
+        self.symmetry = symmetry
         self.encoder = ResNetEncoder(num_layers, width, in_channels=6)
         self.trans_scale, self.rot_scale = float(trans_scale), float(rot_scale)
         ch = scaled_channels(SQUEEZE_CHANNELS, width, 64, minimum=16)
@@ -55,11 +67,24 @@ class PoseNet(nn.Module):
         check_image(img_b, "PoseNet img_b", multiple=32, min_size=32)
         if img_a.shape != img_b.shape:
             raise ValueError(f"PoseNet: img_a {tuple(img_a.shape)} and img_b {tuple(img_b.shape)} differ in shape")
-        features = self.encoder(normalise_image(torch.cat((img_a, img_b), dim=1)))[-1]
-        out = features
+        B = img_a.shape[0]
+        if self.symmetry == "none":
+            out = self._read(img_a, img_b)
+        else:  # every reading in one batched call
+            a, b = [img_a], [img_b]
+            if self.symmetry == "reverse_mirror":
+                a, b = a + [img_a.flip(-1)], b + [img_b.flip(-1)]
+            raw = self._read(torch.cat(a + b), torch.cat(b + a)).split(B)
+            n = len(a)
+            odd = [(raw[i] - raw[n + i]) / 2 for i in range(n)]  # (a, b) minus (b, a)
+            out = odd[0] if n == 1 else (odd[0] + odd[1] * odd[1].new_tensor(MIRROR_SIGNS)) / 2
+        return self.rot_scale * out[:, :3], self.trans_scale * out[:, 3:]
+
+    def _read(self, img_a: torch.Tensor, img_b: torch.Tensor) -> torch.Tensor:
+        """The network itself: (B, 3, H, W) x 2 -> (B, 6) raw outputs, averaged over the image."""
+        out = self.encoder(normalise_image(torch.cat((img_a, img_b), dim=1)))[-1]
         for i, conv in enumerate(self.decoder):
             out = conv(out)
             if i < len(self.decoder) - 1:
                 out = self.relu(out)
-        out = out.mean(dim=(2, 3))  # (B, 6)
-        return self.rot_scale * out[:, :3], self.trans_scale * out[:, 3:]
+        return out.mean(dim=(2, 3))

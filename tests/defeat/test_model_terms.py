@@ -160,3 +160,15 @@ def test_pose_cycle_term_is_added_and_trains_posenet_alone():
     out["pose_cycle"].backward()
     assert sum(p.grad.abs().sum() for p in m.nets["pose"].parameters() if p.grad is not None) > 0
     assert all(p.grad is None for name in ("disp", "feat") for p in m.nets[name].parameters())
+
+
+def test_pose_symmetry_reaches_posenet_from_the_config_and_a_bad_value_is_named():
+    torch.manual_seed(0)
+    m = DeFeatModel(validate({"model": {**SMALL, "pose_symmetry": "reverse"}}))
+    assert m.nets["pose"].symmetry == "reverse"
+    a, b = _batch()[0][:, 0], _batch()[0][:, 1]
+    m.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(m.pose(a, b) @ m.pose(b, a), torch.eye(4).expand(2, 4, 4), rtol=0, atol=1e-4)
+    with pytest.raises(Exception, match="pose_symmetry"):
+        validate({"model": {**SMALL, "pose_symmetry": "odd"}})

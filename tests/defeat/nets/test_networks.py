@@ -316,3 +316,58 @@ def test_featnet_parts_are_the_descriptor_and_the_local_branch_alone() -> None:
     torch.testing.assert_close(desc, net(x))
     torch.testing.assert_close(local, raw / raw.norm(dim=1, keepdim=True), atol=1e-5, rtol=1e-5)
     assert FeatNet(n_dims=6, width=8, blocks=(1, 1, 1, 1)).eval().forward_parts(x)[1] is None
+
+
+def _pose6(net: PoseNet, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.cat(net(a, b), 1).double()
+
+
+def _symmetric_pair(symmetry: str) -> tuple[PoseNet, PoseNet]:
+    """A PoseNet with ``symmetry`` and a plain one with the same weights (eval: BatchNorm as in inference)."""
+    torch.manual_seed(0)
+    plain = PoseNet(width=16, rot_scale=0.1).eval()
+    sym = PoseNet(width=16, rot_scale=0.1, symmetry=symmetry).eval()
+    sym.load_state_dict(plain.state_dict())
+    return sym, plain
+
+
+def test_posenet_reverse_symmetry_is_the_odd_part_of_the_plain_reading() -> None:
+    sym, plain = _symmetric_pair("reverse")
+    a, b = _images(2, 64, 96, seed=1), _images(2, 64, 96, seed=2)
+    expected = (_pose6(plain, a, b) - _pose6(plain, b, a)) / 2
+    torch.testing.assert_close(_pose6(sym, a, b), expected, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(_pose6(sym, b, a), -_pose6(sym, a, b), rtol=0, atol=1e-7)
+    assert _pose6(sym, a, a).abs().max() < 1e-7 < expected.abs().max()
+
+
+def test_posenet_reverse_mirror_symmetry_against_four_plain_readings() -> None:
+    sym, plain = _symmetric_pair("reverse_mirror")
+    a, b = _images(2, 64, 96, seed=3), _images(2, 64, 96, seed=4)
+    fa, fb = a.flip(-1), b.flip(-1)
+    mirror = torch.tensor([1.0, -1.0, -1.0, -1.0, 1.0, 1.0], dtype=torch.float64)
+    odd = (_pose6(plain, a, b) - _pose6(plain, b, a)) / 2
+    odd_mirrored = (_pose6(plain, fa, fb) - _pose6(plain, fb, fa)) / 2
+    torch.testing.assert_close(_pose6(sym, a, b), (odd + mirror * odd_mirrored) / 2, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(_pose6(sym, fa, fb), mirror * _pose6(sym, a, b), rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(_pose6(sym, b, a), -_pose6(sym, a, b), rtol=1e-4, atol=1e-7)
+
+
+def test_mirror_signs_are_the_reflection_of_the_pose() -> None:
+    """Mirroring x maps T to P T P (P = diag(-1, 1, 1)): in float64, the pose of the mirrored signs."""
+    from defeat.geometry import pose_vec_to_mat
+    from defeat.nets.pose_net import MIRROR_SIGNS
+
+    g = torch.Generator().manual_seed(5)
+    v = torch.randn(4, 6, generator=g, dtype=torch.float64) * torch.tensor([0.3] * 3 + [1.0] * 3, dtype=torch.float64)
+    P = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    m = v * torch.tensor(MIRROR_SIGNS, dtype=torch.float64)
+    torch.testing.assert_close(pose_vec_to_mat(m[:, :3], m[:, 3:]), P @ pose_vec_to_mat(v[:, :3], v[:, 3:]) @ P)
+
+
+def test_posenet_symmetry_is_checked_and_built_from_the_config() -> None:
+    with pytest.raises(ValueError, match="symmetry"):
+        PoseNet(width=8, symmetry="odd")
+    nets = build_networks(NetConfig(width=16, use_features=False, pose_symmetry="reverse"))
+    assert nets["pose"].symmetry == "reverse"
+    assert build_networks(SMALL)["pose"].symmetry == "none"
