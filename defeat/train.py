@@ -36,7 +36,8 @@ from .device import pick_device
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
 
-TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "layout", "pose_cycle", "pose_unmasked", "cross_domain")
+TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "layout", "pose_cycle", "pose_unmasked",
+         "cross_domain")
 
 
 def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets | None:

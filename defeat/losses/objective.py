@@ -208,14 +208,13 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         smooth.append(edge_aware_smoothness(disp, img_s) / 2 ** s)
         if s == 0:
             corr0, index0, mask0 = corr, index, mask
-            corr_lf = corr
-            if cfg.use_features and cfg.feat_warp_trains_depth and not cfg.photo_trains_pose:
-                corr_lf = {k: correspondence_map(disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)[1], poses[k], K)
-                           for k in SUPPORT}
+            depth0 = disp_to_depth(disp_full, cfg.min_depth, cfg.max_depth)[1]
+            # L_F through the depth needs the pose's gradient too, which corr0 lacks when the photometric loss leaves it
+            use_live = cfg.use_features and cfg.feat_warp_trains_depth and not cfg.photo_trains_pose
+            corr_lf = {k: correspondence_map(depth0, poses[k], K) for k in SUPPORT} if use_live else corr
             if not cfg.feat_warp_trains_depth or cfg.pose_unmasked_weight > 0:
                 # the same correspondences through a detached depth: L_F's gradient reaches the pose only
-                depth0 = disp_to_depth(disp_full.detach(), cfg.min_depth, cfg.max_depth)[1]
-                corr_fw = {k: correspondence_map(depth0, poses[k], K) for k in SUPPORT}
+                corr_fw = {k: correspondence_map(depth0.detach(), poses[k], K) for k in SUPPORT}
 
     out = {"photo": torch.stack(photo).mean(), "smooth": cfg.smooth_weight * torch.stack(smooth).mean()}
     zero = out["photo"].new_zeros(())

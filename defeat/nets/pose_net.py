@@ -67,17 +67,16 @@ class PoseNet(nn.Module):
         check_image(img_b, "PoseNet img_b", multiple=32, min_size=32)
         if img_a.shape != img_b.shape:
             raise ValueError(f"PoseNet: img_a {tuple(img_a.shape)} and img_b {tuple(img_b.shape)} differ in shape")
-        B = img_a.shape[0]
         if self.symmetry == "none":
             out = self._read(img_a, img_b)
-        else:  # every reading in one batched call
-            a, b = [img_a], [img_b]
+        else:  # every reading in one batched call: the pairs (a, b), then the same pairs reversed
             if self.symmetry == "reverse_mirror":
-                a, b = a + [img_a.flip(-1)], b + [img_b.flip(-1)]
-            raw = self._read(torch.cat(a + b), torch.cat(b + a)).split(B)
-            n = len(a)
-            odd = [(raw[i] - raw[n + i]) / 2 for i in range(n)]  # (a, b) minus (b, a)
-            out = odd[0] if n == 1 else (odd[0] + odd[1] * odd[1].new_tensor(MIRROR_SIGNS)) / 2
+                img_a, img_b = torch.cat((img_a, img_a.flip(-1))), torch.cat((img_b, img_b.flip(-1)))
+            forward, reverse = self._read(torch.cat((img_a, img_b)), torch.cat((img_b, img_a))).chunk(2)
+            out = (forward - reverse) / 2
+            if self.symmetry == "reverse_mirror":
+                plain, mirrored = out.chunk(2)
+                out = (plain + mirrored * mirrored.new_tensor(MIRROR_SIGNS)) / 2
         return self.rot_scale * out[:, :3], self.trans_scale * out[:, 3:]
 
     def _read(self, img_a: torch.Tensor, img_b: torch.Tensor) -> torch.Tensor:
