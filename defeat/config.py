@@ -65,10 +65,15 @@ class ModelConfig:
     feat_fuse_at: Literal["half", "quarter"] = "half"
     pose_trans_scale: float = 0.01
     pose_rot_scale: float = 0.01
-    # "reverse" / "reverse_mirror": PoseNet's output is odd under reversing (and mirroring) the pair by construction
-    # (defeat.nets.pose_net). The trained PoseNet's yaw was an even function of the image's sideways shift: it saw
-    # that the image moved, not which way (docs/experiments.md, "PoseNet cannot tell which way"); "none": the paper's.
-    pose_symmetry: Literal["none", "reverse", "reverse_mirror"] = "none"
+    # "mirror" / "reverse" / "reverse_mirror": PoseNet's output is odd under mirroring (and reversing) the pair by
+    # construction (defeat.nets.pose_net). The trained PoseNet's yaw was an even function of the image's sideways
+    # shift: it saw that the image moved, not which way (docs/experiments.md, "PoseNet cannot tell which way");
+    # "none": the paper's.
+    pose_symmetry: Literal["none", "mirror", "reverse", "reverse_mirror"] = "none"
+    # PoseNet reads the pair averaged over d x d blocks. Its response to a sideways shift stops growing at a few
+    # pixels of its input while the towns' turns move the image about three times as far per frame at the trained
+    # size (docs/experiments.md, "PoseNet's turns stop at a few pixels"); 1: the paper's full-resolution input.
+    pose_downsample: Literal[1, 2, 4] = 1
     use_features: bool = True
     pretrained: Optional[str] = None
     min_depth: float = 0.1

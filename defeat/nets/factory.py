@@ -25,8 +25,8 @@ class NetConfig:
     to ``pretrained`` when both encoders have the same depth. None = from scratch. feat_blocks: residual blocks
     in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model). feat_local: FeatNet's
     full-resolution branch, feat_local_input what it sees and feat_local_mix how it joins, feat_fuse_at the
-    resolution of the fusing convolution (:class:`FeatNet`). pose_symmetry: what PoseNet's output is odd under
-    (:class:`PoseNet`).
+    resolution of the fusing convolution (:class:`FeatNet`). pose_symmetry: what PoseNet's output is odd under;
+    pose_downsample: the block size PoseNet averages its input over (:class:`PoseNet`).
     """
 
     num_layers: int = ModelConfig.num_layers
@@ -45,6 +45,7 @@ class NetConfig:
     feat_local_mix: float = ModelConfig.feat_local_mix
     feat_fuse_at: str = ModelConfig.feat_fuse_at
     pose_symmetry: str = ModelConfig.pose_symmetry
+    pose_downsample: int = ModelConfig.pose_downsample
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:
@@ -54,7 +55,8 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
     """
     nets = nn.ModuleDict({
         "disp": DispNet(cfg.num_layers, cfg.width),
-        "pose": PoseNet(cfg.pose_num_layers, cfg.width, cfg.pose_trans_scale, cfg.pose_rot_scale, cfg.pose_symmetry),
+        "pose": PoseNet(cfg.pose_num_layers, cfg.width, cfg.pose_trans_scale, cfg.pose_rot_scale, cfg.pose_symmetry,
+                        cfg.pose_downsample),
     })
     if cfg.use_features:
         nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local,

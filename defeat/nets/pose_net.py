@@ -12,13 +12,14 @@ for released checkpoints keeps the first 6 output channels of ``decoder.3``.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .layers import check_image, normalise_image, scaled_channels
 from .resnet import ResNetEncoder
 
 SQUEEZE_CHANNELS = 256  # official value for width 64
-SYMMETRIES = ("none", "reverse", "reverse_mirror")
+SYMMETRIES = ("none", "mirror", "reverse", "reverse_mirror")
 # Mirroring the image left-right (x -> -x) maps an axis-angle (wx, wy, wz) to (wx, -wy, -wz) (a pseudovector
 # under the reflection) and a translation (tx, ty, tz) to (-tx, ty, tz).
 MIRROR_SIGNS = (1.0, -1.0, -1.0, -1.0, 1.0, 1.0)
@@ -32,19 +33,24 @@ class PoseNet(nn.Module):
         width: encoder base channels (64 = standard); decoder channels are 256 * width / 64 (at least 16).
         trans_scale: factor on the raw translation output (official code 0.01, paper 0.001).
         rot_scale: factor on the raw axis-angle output (official code and monodepth2: 0.01).
-        symmetry: "none" (the paper's PoseNet); "reverse": the output is half the network's reading of (a, b)
-            minus its reading of (b, a), so that reversing the pair negates the motion by construction;
-            "reverse_mirror": that, averaged with the mirrored pair's output mirrored back, so that a mirrored
-            pair gets the mirrored motion. A reading that does not depend on the order (or on the side) cancels.
-            The negation inverts the rotation exactly and the translation to first order in the rotation.
+        symmetry: "none" (the paper's PoseNet); "mirror": the output is the average of the network's reading of the
+            pair and of the mirrored pair's reading mirrored back, so that a mirrored pair gets the mirrored motion
+            (a yaw that does not depend on the side cancels, the forward motion stays); "reverse": half the
+            reading of (a, b) minus that of (b, a), so that reversing the pair negates the motion (a reading that
+            does not depend on the order cancels, forward motion included); "reverse_mirror": both. The negation
+            inverts the rotation exactly and the translation to first order in the rotation.
+        downsample: d > 1 averages each image over d x d blocks before the encoder, so that a shift of s pixels
+            reaches it as s / d.
     """
 
     def __init__(self, num_layers: int = 18, width: int = 64, trans_scale: float = 0.01,
-                 rot_scale: float = 0.01, symmetry: str = "none") -> None:
+                 rot_scale: float = 0.01, symmetry: str = "none", downsample: int = 1) -> None:
         super().__init__()
         if symmetry not in SYMMETRIES:
             raise ValueError(f"PoseNet symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
-        self.symmetry = symmetry
+        if downsample not in (1, 2, 4):
+            raise ValueError(f"PoseNet downsample must be 1, 2 or 4, got {downsample!r}")
+        self.symmetry, self.downsample = symmetry, int(downsample)
         self.encoder = ResNetEncoder(num_layers, width, in_channels=6)
         self.trans_scale, self.rot_scale = float(trans_scale), float(rot_scale)
         ch = scaled_channels(SQUEEZE_CHANNELS, width, 64, minimum=16)
@@ -67,16 +73,19 @@ class PoseNet(nn.Module):
         check_image(img_b, "PoseNet img_b", multiple=32, min_size=32)
         if img_a.shape != img_b.shape:
             raise ValueError(f"PoseNet: img_a {tuple(img_a.shape)} and img_b {tuple(img_b.shape)} differ in shape")
-        if self.symmetry == "none":
+        if self.downsample > 1:  # the encoder's last map is only averaged, so no stride needs to divide the result
+            img_a, img_b = F.avg_pool2d(img_a, self.downsample), F.avg_pool2d(img_b, self.downsample)
+        mirror = self.symmetry in ("mirror", "reverse_mirror")
+        if mirror:  # every reading in one batched call: the pairs, then the same pairs mirrored
+            img_a, img_b = torch.cat((img_a, img_a.flip(-1))), torch.cat((img_b, img_b.flip(-1)))
+        if self.symmetry in ("none", "mirror"):
             out = self._read(img_a, img_b)
-        else:  # every reading in one batched call: the pairs (a, b), then the same pairs reversed
-            if self.symmetry == "reverse_mirror":
-                img_a, img_b = torch.cat((img_a, img_a.flip(-1))), torch.cat((img_b, img_b.flip(-1)))
+        else:  # the pairs (a, b), then the same pairs reversed
             forward, reverse = self._read(torch.cat((img_a, img_b)), torch.cat((img_b, img_a))).chunk(2)
             out = (forward - reverse) / 2
-            if self.symmetry == "reverse_mirror":
-                plain, mirrored = out.chunk(2)
-                out = (plain + mirrored * mirrored.new_tensor(MIRROR_SIGNS)) / 2
+        if mirror:
+            plain, mirrored = out.chunk(2)
+            out = (plain + mirrored * mirrored.new_tensor(MIRROR_SIGNS)) / 2
         return self.rot_scale * out[:, :3], self.trans_scale * out[:, 3:]
 
     def _read(self, img_a: torch.Tensor, img_b: torch.Tensor) -> torch.Tensor:

@@ -353,6 +353,19 @@ def test_posenet_reverse_mirror_symmetry_against_four_plain_readings() -> None:
     torch.testing.assert_close(_pose6(sym, b, a), -_pose6(sym, a, b), rtol=1e-4, atol=1e-7)
 
 
+def test_posenet_mirror_symmetry_against_two_plain_readings() -> None:
+    """Mirror only: the yaw a frame paired with itself gets cancels, its forward motion does not."""
+    sym, plain = _symmetric_pair("mirror")
+    a, b = _images(2, 64, 96, seed=8), _images(2, 64, 96, seed=9)
+    mirror = torch.tensor([1.0, -1.0, -1.0, -1.0, 1.0, 1.0], dtype=torch.float64)
+    expected = (_pose6(plain, a, b) + mirror * _pose6(plain, a.flip(-1), b.flip(-1))) / 2
+    torch.testing.assert_close(_pose6(sym, a, b), expected, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(_pose6(sym, a.flip(-1), b.flip(-1)), mirror * _pose6(sym, a, b), rtol=1e-4, atol=1e-7)
+    symmetric = torch.cat((a[..., :48], a[..., :48].flip(-1)), -1)  # a left-right symmetric image
+    same = _pose6(sym, symmetric, symmetric)
+    assert same[:, [1, 2, 3]].abs().max() < 1e-7 < same[:, 5].abs().min()
+
+
 def test_mirror_signs_are_the_reflection_of_the_pose() -> None:
     """Mirroring x maps T to P T P (P = diag(-1, 1, 1)): in float64, the pose of the mirrored signs."""
     from defeat.geometry import pose_vec_to_mat
@@ -371,3 +384,31 @@ def test_posenet_symmetry_is_checked_and_built_from_the_config() -> None:
     nets = build_networks(NetConfig(width=16, use_features=False, pose_symmetry="reverse"))
     assert nets["pose"].symmetry == "reverse"
     assert build_networks(SMALL)["pose"].symmetry == "none"
+
+
+@pytest.mark.parametrize("d", [2, 4])
+def test_posenet_downsample_reads_the_block_means(d: int) -> None:
+    """downsample=d is the plain net's reading of each image's d x d block means (computed here by a reshape, in
+    float64); the trained size 96x320 is allowed although the means are not a multiple of 32."""
+    torch.manual_seed(0)
+    plain = PoseNet(width=16, rot_scale=0.1).eval()
+    pooled = PoseNet(width=16, rot_scale=0.1, downsample=d).eval()
+    pooled.load_state_dict(plain.state_dict())
+    a, b = _images(2, 96, 320, seed=6), _images(2, 96, 320, seed=7)
+
+    def block_mean(x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        return x.double().reshape(n, c, h // d, d, w // d, d).mean(dim=(3, 5)).float()
+
+    with torch.no_grad():
+        raw = plain._read(block_mean(a), block_mean(b)).double()
+    expected = torch.cat((0.1 * raw[:, :3], 0.01 * raw[:, 3:]), 1)
+    torch.testing.assert_close(_pose6(pooled, a, b), expected, rtol=1e-4, atol=1e-7)
+    assert (_pose6(pooled, a, b) - _pose6(plain, a, b)).abs().max() > 1e-5
+
+
+def test_posenet_downsample_is_checked_and_built_from_the_config() -> None:
+    with pytest.raises(ValueError, match="downsample"):
+        PoseNet(width=8, downsample=3)
+    assert build_networks(NetConfig(width=16, use_features=False, pose_downsample=2))["pose"].downsample == 2
+    assert build_networks(SMALL)["pose"].downsample == 1
