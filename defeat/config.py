@@ -74,6 +74,10 @@ class ModelConfig:
     # pixels of its input while the towns' turns move the image about three times as far per frame at the trained
     # size (docs/experiments.md, "PoseNet's turns stop at a few pixels"); 1: the paper's full-resolution input.
     pose_downsample: Literal[1, 2, 4] = 1
+    # r > 0: PoseNet compares the two frames' own features over r cells of 4 pixels sideways (a cost volume, as
+    # FlowNetC's) instead of stacking them: the stacked PoseNet's turn is a step, not a measure of the shift
+    # (docs/experiments.md, "PoseNet's turns stop at a few pixels"); 0: the paper's.
+    pose_correlation: Literal[0, 2, 4, 6, 8] = 0
     use_features: bool = True
     pretrained: Optional[str] = None
     min_depth: float = 0.1

@@ -29,7 +29,8 @@ def net_config(cfg: dict) -> NetConfig:
                      pretrained=m["pretrained"], feat_blocks=tuple(m["feat_blocks"]),
                      feat_local=m["feat_local"], feat_local_input=m["feat_local_input"],
                      feat_local_mix=m["feat_local_mix"], feat_fuse_at=m["feat_fuse_at"],
-                     pose_symmetry=m["pose_symmetry"], pose_downsample=m["pose_downsample"])
+                     pose_symmetry=m["pose_symmetry"], pose_downsample=m["pose_downsample"],
+                     pose_correlation=m["pose_correlation"])
 
 
 def loss_config(cfg: dict) -> LossConfig:

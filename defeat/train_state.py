@@ -11,7 +11,8 @@
 descriptor (``--set model.feat_dims=32``: FeatNet's last projections keep their trained rows): every trained
 weight and its Adam moments as they were, the new parameters at their initialisation (drawn with the run's
 seed), the step and schedule unchanged. A new PoseNet output factor (``--set model.pose_rot_scale=0.1``) keeps
-what PoseNet predicts and changes how fast Adam moves it.
+what PoseNet predicts and changes how fast Adam moves it. ``--new-pose`` builds PoseNet anew under the keys
+(``--set model.pose_correlation=6``, another architecture): DispNet, FeatNet and their Adam state as they were.
 
 ``ablate`` branches the "no feat" ablation off the full model: the same checkpoint without FeatNet (its
 weights and Adam moments), ``model.use_features`` false. Until ``loss.feat_warp_warmup`` no feature term
@@ -143,8 +144,12 @@ def without_features(ck: dict) -> dict:
     return {**ck, "config": config, "model": model, "optimizer": optimizer}
 
 
-def grown(ck: dict, model_keys: dict) -> dict:
-    """The training checkpoint ``ck`` under the model keys ``model_keys``, which may only add parameters."""
+POSE = "nets.pose."
+
+
+def grown(ck: dict, model_keys: dict, new_pose: bool = False) -> dict:
+    """The training checkpoint ``ck`` under the model keys ``model_keys``, which may only add parameters; with
+    ``new_pose``, PoseNet is built anew under them instead (its weights at their initialisation, no Adam state)."""
     from .model import DeFeatModel
 
     cfg = ck["config"]
@@ -157,6 +162,8 @@ def grown(ck: dict, model_keys: dict) -> dict:
         state = DeFeatModel(config).state_dict()
     widened = {}
     for k, v in ck["model"].items():
+        if new_pose and k.startswith(POSE):
+            continue
         if k in state and state[k].shape == v.shape:
             state[k] = v
         elif k in state and _widens(k, v.shape, state[k].shape):
@@ -165,12 +172,15 @@ def grown(ck: dict, model_keys: dict) -> dict:
         else:
             raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
     new = _trainable(config)
+    kept = [n for n in new if not (new_pose and n.startswith(POSE))]
     optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), new)
+    optimizer["state"] = {j: v for j, v in optimizer["state"].items() if new[j] in kept}
     for j, name in enumerate(new):  # the new rows of a widened projection start without moments
         if name in widened and j in optimizer["state"]:
             optimizer["state"][j] = {m: _pad_rows(t, widened[name]) if m in MOMENTS else t
                                      for m, t in optimizer["state"][j].items()}
-    _rescale_pose_output(state, optimizer, new, cfg["model"], config["model"])
+    if not new_pose:
+        _rescale_pose_output(state, optimizer, new, cfg["model"], config["model"])
     return {**ck, "config": config, "model": state, "optimizer": optimizer}
 
 
@@ -239,10 +249,10 @@ def ablate(checkpoint: Path, run: Path) -> dict:
     return _branch(without_features(load_checkpoint(checkpoint)), checkpoint, run)
 
 
-def grow(checkpoint: Path, run: Path, model_keys: dict) -> dict:
+def grow(checkpoint: Path, run: Path, model_keys: dict, new_pose: bool = False) -> dict:
     """Start the run folder ``run`` from the training ``checkpoint`` with the networks of ``model_keys``."""
     _require_new_run(run, "grow")
-    return _branch(grown(load_checkpoint(checkpoint), model_keys), checkpoint, run)
+    return _branch(grown(load_checkpoint(checkpoint), model_keys, new_pose), checkpoint, run)
 
 
 def _model_keys(items: list[str]) -> dict:
@@ -280,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--checkpoint", required=True)
     g.add_argument("--run", required=True)
     g.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE", required=True)
+    g.add_argument("--new-pose", action="store_true",
+                   help="build PoseNet anew under the keys (another architecture); DispNet and FeatNet are kept")
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
@@ -287,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
         elif args.cmd == "grow":
             keys = _model_keys(args.set)
-            info = grow(Path(args.checkpoint), Path(args.run), keys)
+            info = grow(Path(args.checkpoint), Path(args.run), keys, args.new_pose)
             sets = " ".join(f"--set model.{k}={json.dumps(v)}" for k, v in keys.items())
             print(f"{args.run}: grown at step {info['step']}; continue with defeat.train --resume {sets}")
         elif args.cmd == "ablate":

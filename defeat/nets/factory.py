@@ -26,7 +26,8 @@ class NetConfig:
     in FeatNet's four stages (official (3, 16, 3, 3); fewer make a CPU-sized model). feat_local: FeatNet's
     full-resolution branch, feat_local_input what it sees and feat_local_mix how it joins, feat_fuse_at the
     resolution of the fusing convolution (:class:`FeatNet`). pose_symmetry: what PoseNet's output is odd under;
-    pose_downsample: the block size PoseNet averages its input over (:class:`PoseNet`).
+    pose_downsample: the block size PoseNet averages its input over; pose_correlation: the radius of its cost
+    volume, 0 for the stacked frames (:class:`PoseNet`).
     """
 
     num_layers: int = ModelConfig.num_layers
@@ -46,6 +47,7 @@ class NetConfig:
     feat_fuse_at: str = ModelConfig.feat_fuse_at
     pose_symmetry: str = ModelConfig.pose_symmetry
     pose_downsample: int = ModelConfig.pose_downsample
+    pose_correlation: int = ModelConfig.pose_correlation
 
 
 def build_networks(cfg: NetConfig) -> nn.ModuleDict:
@@ -56,7 +58,7 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
     nets = nn.ModuleDict({
         "disp": DispNet(cfg.num_layers, cfg.width),
         "pose": PoseNet(cfg.pose_num_layers, cfg.width, cfg.pose_trans_scale, cfg.pose_rot_scale, cfg.pose_symmetry,
-                        cfg.pose_downsample),
+                        cfg.pose_downsample, cfg.pose_correlation),
     })
     if cfg.use_features:
         nets["feat"] = FeatNet(cfg.feat_dims, cfg.feat_width, tuple(cfg.feat_blocks), cfg.feat_local,
@@ -68,5 +70,6 @@ def build_networks(cfg: NetConfig) -> nn.ModuleDict:
     if cfg.pretrained is not None:
         load_torchvision_resnet(nets["disp"].encoder, cfg.pretrained)
     if pose_weights is not None:
-        load_torchvision_resnet(nets["pose"].encoder, pose_weights)
+        pose = nets["pose"]
+        load_torchvision_resnet(pose.encoder.resnet if pose.correlation else pose.encoder, pose_weights)
     return nets

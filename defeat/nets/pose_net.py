@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import check_image, normalise_image, scaled_channels
+from .pose_correlation import CorrelationEncoder
 from .resnet import ResNetEncoder
 
 SQUEEZE_CHANNELS = 256  # official value for width 64
@@ -39,19 +40,24 @@ class PoseNet(nn.Module):
             reading of (a, b) minus that of (b, a), so that reversing the pair negates the motion (a reading that
             does not depend on the order cancels, forward motion included); "reverse_mirror": both. The negation
             inverts the rotation exactly and the translation to first order in the rotation.
+        correlation: r > 0 describes each frame on its own and compares them over r cells of 4 pixels sideways
+            (:class:`CorrelationEncoder`) instead of stacking them as six channels (the paper's; 0).
         downsample: d > 1 averages each image over d x d blocks before the encoder, so that a shift of s pixels
             reaches it as s / d.
     """
 
     def __init__(self, num_layers: int = 18, width: int = 64, trans_scale: float = 0.01,
-                 rot_scale: float = 0.01, symmetry: str = "none", downsample: int = 1) -> None:
+                 rot_scale: float = 0.01, symmetry: str = "none", downsample: int = 1,
+                 correlation: int = 0) -> None:
         super().__init__()
         if symmetry not in SYMMETRIES:
             raise ValueError(f"PoseNet symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
         if downsample not in (1, 2, 4):
             raise ValueError(f"PoseNet downsample must be 1, 2 or 4, got {downsample!r}")
         self.symmetry, self.downsample = symmetry, int(downsample)
-        self.encoder = ResNetEncoder(num_layers, width, in_channels=6)
+        self.correlation = int(correlation)
+        self.encoder = (CorrelationEncoder(num_layers, width, self.correlation) if self.correlation
+                        else ResNetEncoder(num_layers, width, in_channels=6))
         self.trans_scale, self.rot_scale = float(trans_scale), float(rot_scale)
         ch = scaled_channels(SQUEEZE_CHANNELS, width, 64, minimum=16)
         self.decoder = nn.ModuleList([
@@ -90,7 +96,10 @@ class PoseNet(nn.Module):
 
     def _read(self, img_a: torch.Tensor, img_b: torch.Tensor) -> torch.Tensor:
         """The network itself: (B, 3, H, W) x 2 -> (B, 6) raw outputs, averaged over the image."""
-        out = self.encoder(normalise_image(torch.cat((img_a, img_b), dim=1)))[-1]
+        if self.correlation:
+            out = self.encoder(normalise_image(img_a), normalise_image(img_b))
+        else:
+            out = self.encoder(normalise_image(torch.cat((img_a, img_b), dim=1)))[-1]
         for i, conv in enumerate(self.decoder):
             out = conv(out)
             if i < len(self.decoder) - 1:

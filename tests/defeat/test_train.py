@@ -378,6 +378,34 @@ def test_grow_to_a_new_pose_factor_keeps_what_posenet_predicts(straight_run, tmp
     assert _state(branch / "checkpoints" / "last.pt")["step"] == 6
 
 
+def test_grow_new_pose_rebuilds_posenet_and_keeps_the_rest(straight_run, tmp_path, data_root):
+    """grow --new-pose --set model.pose_correlation=2: PoseNet at its initialisation (the run's seed) without Adam
+    state, DispNet and FeatNet and their moments as trained; without --new-pose the new shapes are refused."""
+    from defeat.model import DeFeatModel
+    from defeat.train_state import main as state_main
+
+    src = straight_run / "checkpoints" / "last.pt"
+    key = "model.pose_correlation=2"
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(tmp_path / "refused"), "--set", key]) == 2
+    branch = tmp_path / "corr"
+    assert state_main(["grow", "--checkpoint", str(src), "--run", str(branch), "--set", key, "--new-pose"]) == 0
+    a, b = _state(src), _state(branch / "checkpoints" / "last.pt")
+    assert b["config"]["model"]["pose_correlation"] == 2 and b["step"] == a["step"]
+    torch.manual_seed(int(a["config"]["seed"]))
+    fresh = DeFeatModel(b["config"]).state_dict()
+    names_a = [n for n, _ in DeFeatModel(a["config"]).named_parameters()]
+    for j, (name, _) in enumerate(DeFeatModel(b["config"]).named_parameters()):
+        if name.startswith("nets.pose."):
+            assert torch.equal(b["model"][name], fresh[name]) and j not in b["optimizer"]["state"], name
+        else:
+            assert torch.equal(b["model"][name], a["model"][name]), name
+            i = names_a.index(name)
+            assert torch.equal(b["optimizer"]["state"][j]["exp_avg"], a["optimizer"]["state"][i]["exp_avg"]), name
+    assert any(k.startswith("nets.pose.encoder.fuse.") for k in b["model"])
+    assert main(_args(branch, data_root, 6, key) + ["--resume"]) == 0
+    assert _state(branch / "checkpoints" / "last.pt")["step"] == 6
+
+
 def test_grow_widens_the_descriptor_keeping_its_trained_rows(straight_run, tmp_path, data_root):
     """grow --set model.feat_dims: the two last projections keep their trained rows (and moments, the new rows'
     moments zero), every other weight is unchanged, the unnormalised descriptor's old channels are exactly the
