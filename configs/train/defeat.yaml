@@ -38,7 +38,7 @@ model:
   # From step 10211 of the committed run (defeat.train_state grow): PoseNet's output is the average of its reading
   # of the pair and of the mirrored pair's, mirrored back. Its yaw had become the same for a sideways shift either
   # way (it saw that the image moved, not which way), and the turns got a rotation of the wrong sign; this cancels
-  # such a reading and keeps the forward motion (docs/experiments.md, "A PoseNet odd under mirroring").
+  # such a reading and keeps the forward motion (docs/experiments.md, "a PoseNet odd under mirroring").
   pose_symmetry: mirror
 loss:
   max_positives: 4000
