@@ -70,9 +70,10 @@ class ModelConfig:
     # shift: it saw that the image moved, not which way (docs/experiments.md, "PoseNet cannot tell which way");
     # "none": the paper's.
     pose_symmetry: Literal["none", "mirror", "reverse", "reverse_mirror"] = "none"
-    # PoseNet reads the pair averaged over d x d blocks. Its response to a sideways shift stops growing at a few
-    # pixels of its input while the towns' turns move the image about three times as far per frame at the trained
-    # size (docs/experiments.md, "PoseNet's turns stop at a few pixels"); 1: the paper's full-resolution input.
+    # PoseNet reads the pair averaged over d x d blocks, so that a shift reaches its first layers d times smaller.
+    # Tried because its response to a sideways shift stops growing at a few pixels, short of the towns' turns; it
+    # moved where the response stops, not how far it goes (docs/experiments.md, "PoseNet's turns stop at a few
+    # pixels"); 1: the paper's full-resolution input.
     pose_downsample: Literal[1, 2, 4] = 1
     # r > 0: PoseNet compares the two frames' own features over r cells of 4 pixels sideways (a cost volume, as
     # FlowNetC's) instead of stacking them: the stacked PoseNet's turn is a step, not a measure of the shift

@@ -172,9 +172,9 @@ def grown(ck: dict, model_keys: dict, new_pose: bool = False) -> dict:
         else:
             raise CheckpointError(f"{model_keys} changes or removes the trained parameter {k}; grow only adds parts")
     new = _trainable(config)
-    kept = [n for n in new if not (new_pose and n.startswith(POSE))]
     optimizer = _optimizer_by_name(ck["optimizer"], _trainable(cfg), new)
-    optimizer["state"] = {j: v for j, v in optimizer["state"].items() if new[j] in kept}
+    if new_pose:  # the new PoseNet starts with a fresh Adam
+        optimizer["state"] = {j: v for j, v in optimizer["state"].items() if not new[j].startswith(POSE)}
     for j, name in enumerate(new):  # the new rows of a widened projection start without moments
         if name in widened and j in optimizer["state"]:
             optimizer["state"][j] = {m: _pad_rows(t, widened[name]) if m in MOMENTS else t
@@ -186,7 +186,7 @@ def grown(ck: dict, model_keys: dict, new_pose: bool = False) -> dict:
 
 # PoseNet's last layer: rows 0:3 give the rotation (times model.pose_rot_scale), rows 3:6 the translation.
 POSE_OUT = {"pose_rot_scale": slice(0, 3), "pose_trans_scale": slice(3, 6)}
-POSE_LAYER = "nets.pose.decoder.3."
+POSE_LAYER = POSE + "decoder.3."
 POWER = {"exp_avg": 1, "exp_avg_sq": 2}  # how each Adam moment scales with the gradient
 
 

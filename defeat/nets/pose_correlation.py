@@ -2,8 +2,8 @@
 
 Why: the paper's PoseNet stacks the two frames as six channels, so a displacement has to be found by filters that
 see both frames through a 7x7 window at stride 2. The project's quarter-width PoseNet, trained from scratch,
-learned a step rather than a measure: the same rotation for every sideways shift beyond a few pixels, about half
-of the towns' turns (docs/experiments.md, "PoseNet's turns stop at a few pixels"). A cost volume (as FlowNetC's)
+learned a step rather than a measure: the same rotation for every sideways shift beyond a few pixels, short of
+the towns' turns (docs/experiments.md, "PoseNet's turns stop at a few pixels"). A cost volume (as FlowNetC's)
 hands the later layers the match score of every displacement in the window, which they can read the shift off.
 """
 from __future__ import annotations

@@ -6,6 +6,7 @@ import torch
 
 from defeat.nets import NetConfig, PoseNet, build_networks
 from defeat.nets.pose_correlation import ROWS, CorrelationEncoder, local_correlation
+from defeat.nets.resnet import ResNetEncoder
 
 
 def _maps(seed: int, shape: tuple[int, ...] = (2, 5, 6, 9), dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -65,4 +66,5 @@ def test_posenet_with_correlation_is_built_from_the_config_and_keeps_its_symmetr
         p = torch.cat(pose(a, b), 1)
         pm = torch.cat(pose(a.flip(-1), b.flip(-1)), 1)
     torch.testing.assert_close(pm, mirror * p, rtol=1e-4, atol=1e-7)
-    assert isinstance(PoseNet(width=8).encoder, type(build_networks(NetConfig(width=8, use_features=False))["pose"].encoder))
+    assert isinstance(build_networks(NetConfig(width=8, use_features=False))["pose"].encoder, ResNetEncoder)
+    assert isinstance(PoseNet(width=8).encoder, ResNetEncoder)
