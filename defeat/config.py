@@ -162,6 +162,19 @@ class LossConfig:
     # terms (pose_unmasked, pose_cycle, L_F). The automask's pose gradient on a wrong turn points away from the right
     # rotation (docs/experiments.md, "the automask hides a wrong turn"); True: the paper's objective.
     photo_trains_pose: bool = True
+    # Direct alignment (defeat.losses.pose_align): Gauss-Newton on the photometric error through the detached depth,
+    # from PoseNet's pose, coarse to fine. PoseNet answered any turn with about the same few degrees, and DispNet
+    # trained on such poses stayed far from what it reached on true ones. pose_align: the photometric loss and the
+    # contrastive positives warp with the aligned pose (detached) instead of PoseNet's; pose_align_weight: weight of
+    # PoseNet's pull towards it (mean smooth-L1 flow difference, px). Self-supervised; False / 0: off (the paper's).
+    pose_align: bool = False
+    pose_align_weight: float = 0.0
+    pose_align_levels: tuple[int, ...] = (4, 2)
+    pose_align_iters: int = 4
+    # The aligned translation keeps the length of PoseNet's (five degrees of freedom), and the photometric loss warps
+    # with that length differentiable in PoseNet's: the depth's scale stays tied to PoseNet's, which learns slowly.
+    # Free (False), the translation takes the length the depth implies and the depth drifts to flat (docs/experiments.md).
+    pose_align_keep_norm: bool = True
     compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 

@@ -37,7 +37,7 @@ from .data.triplets import TripletSet, batch_indices, color_jitter, step_generat
 from .model import DeFeatModel
 
 TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "layout", "pose_cycle", "pose_unmasked",
-         "cross_domain")
+         "pose_align", "cross_domain")
 
 
 def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets | None:
@@ -245,8 +245,7 @@ class Trainer:
         self.bad_steps = 0
         logged = {"loss": loss.item()} | ({"lr_scale": scale} if scale < 1 else {})
         logged.update({k: float(out[k].detach()) for k in TERMS if k in out})
-        if "automask_frac" in out:
-            logged["automask_frac"] = float(out["automask_frac"])
+        logged.update({k: float(out[k]) for k in ("automask_frac", "align_cost_ratio") if k in out})
         return logged
 
     # -- the loop ----------------------------------------------------------------------

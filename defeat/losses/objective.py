@@ -43,6 +43,7 @@ from .contrastive import other_image_negatives, pixelwise_contrastive
 from .masking import automask, min_reprojection
 from .mining import mine_negatives, sample_positives
 from .photometric import warp_error
+from .pose_align import align_pose, flow_difference, with_translation_norm
 from .smoothness import edge_aware_smoothness
 
 SUPPORT = (-1, 1)
@@ -182,8 +183,10 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
             or None: L_F compares ``feats``.
     Returns:
         "loss" (weighted total), "photo", "smooth" (lambda applied), "feat_warp", "contrastive"
-        (unweighted; zeros when features are off), "automask_frac", and "pose_unmasked" (unweighted) when
-        ``loss.pose_unmasked_weight`` > 0; all scalars.
+        (unweighted; zeros when features are off), "automask_frac", "pose_unmasked" (unweighted) when
+        ``loss.pose_unmasked_weight`` > 0, "align_cost_ratio" (aligned over PoseNet's photometric cost) with
+        ``loss.pose_align`` or ``pose_align_weight``, and "pose_align" (unweighted) when that weight is > 0;
+        all scalars.
     """
     _check_inputs(images, disps, poses, K, feats, cfg)
     target = images[0]
@@ -197,6 +200,11 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     # photo_trains_pose False: the automasked loss trains the depth alone; the correspondences of the other terms keep
     # the pose's gradient (contrastive positives are detached anyway, L_F with a detached depth uses corr_fw)
     photo_poses = poses if cfg.photo_trains_pose else {k: p.detach() for k, p in poses.items()}
+    aligned = _aligned_poses(images, disps[0], poses, K, cfg) if cfg.pose_align or cfg.pose_align_weight > 0 else None
+    if cfg.pose_align:
+        # rotation and direction aligned (detached); with keep_norm the length stays PoseNet's, with its gradient
+        photo_poses = ({k: with_translation_norm(T, photo_poses[k]) for k, T in aligned[0].items()}
+                       if cfg.pose_align_keep_norm else aligned[0])
     photo, smooth = [], []
     for s in range(cfg.num_scales):
         disp = disps[s]
@@ -233,5 +241,24 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
     if cfg.pose_unmasked_weight > 0:
         out["pose_unmasked"] = pose_unmasked(images, corr_fw, cfg)
         out["loss"] = out["loss"] + cfg.pose_unmasked_weight * out["pose_unmasked"]
+    if aligned is not None:
+        poses_d, depth_d, cost_ratio = aligned
+        out["align_cost_ratio"] = cost_ratio
+        if cfg.pose_align_weight > 0:
+            out["pose_align"] = torch.stack([flow_difference(depth_d, K, poses[k], poses_d[k]) for k in SUPPORT]).mean()
+            out["loss"] = out["loss"] + cfg.pose_align_weight * out["pose_align"]
     out["automask_frac"] = mask0.float().mean().detach()
     return out
+
+
+def _aligned_poses(images, disp0, poses, K, cfg):
+    """Both support poses aligned in one batched call: ({k: (B, 4, 4)}, the detached depth, the mean ratio of the
+    aligned cost to PoseNet's)."""
+    B = images[0].shape[0]
+    depth = disp_to_depth(disp0.detach(), cfg.min_depth, cfg.max_depth)[1]
+    n = len(SUPPORT)
+    T, cost0, cost = align_pose(images[0].repeat(n, 1, 1, 1), torch.cat([images[k] for k in SUPPORT]),
+                                depth.repeat(n, 1, 1, 1), K.repeat(n, 1, 1), torch.cat([poses[k] for k in SUPPORT]),
+                                tuple(cfg.pose_align_levels), cfg.pose_align_iters, keep_norm=cfg.pose_align_keep_norm)
+    ratio = (cost / cost0.clamp(min=1e-12)).mean()
+    return {k: T[i * B:(i + 1) * B] for i, k in enumerate(SUPPORT)}, depth, ratio
