@@ -488,3 +488,11 @@ def test_full_run_shares_depth_and_pose_with_the_no_feat_run_until_feature_warp_
     shared = [k for k in b if k.startswith(("nets.disp.", "nets.pose."))]
     assert shared and all(torch.equal(a[k], b[k]) for k in shared)
     assert any(k.startswith("nets.feat.") for k in a)
+
+
+def test_pose_alignment_trains_and_logs_its_terms(tmp_path, data_root):
+    out = tmp_path / "align"
+    assert main(_args(out, data_root, 2, "loss.pose_align=true", "loss.pose_align_weight=0.1",
+                      "loss.pose_align_levels=[4,2]", "loss.pose_align_iters=2")) == 0
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["pose_align"] >= 0 and 0 < r["align_cost_ratio"] <= 1 for r in rows)
