@@ -34,6 +34,7 @@ from .data.image_io import read_image
 from .device import pick_device
 from .geometry import disp_to_depth
 from .model import DeFeatModel
+from .nets.feat_points import descriptors_at
 from .visualize import colorize_depth, colorize_features, feature_projection
 
 DEPTH_PNG_SCALE = 256.0  # KITTI depth convention: depth_m = png / 256
@@ -136,6 +137,34 @@ class DeFeatPredictor:
         feats = self.model.nets["feat"](x) if self.has_features else None
         _finite("depth", depth, self.source)
         return _dense(depth), None if feats is None else _dense(_finite("descriptors", feats, self.source))
+
+    @torch.inference_mode()
+    def depth(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> DispNet's depth (B, 1, h, w) at :attr:`input_size`."""
+        m = self.cfg["model"]
+        _, depth = disp_to_depth(self.model.nets["disp"](self._prepare(images, self.input_size))[0],
+                                 m["min_depth"], m["max_depth"])
+        return _dense(_finite("depth", depth, self.source))
+
+    @torch.inference_mode()
+    def descriptors_at(self, images: torch.Tensor, points: list[np.ndarray],
+                       image_size: tuple[int, int] | None = None) -> list[np.ndarray]:
+        """FeatNet's descriptors at :attr:`input_size` sampled at sub-pixel points, without the dense map.
+
+        Args:
+            images: (B, 3, H, W) in [0, 1].
+            points: B arrays (M_b, 2) of positions (u, v) in a frame of ``image_size`` (default (H, W)).
+        Returns:
+            B float32 arrays (M_b, n), unit norm: what
+            :func:`slam.frontend.keypoints.sample_descriptors` reads from :meth:`features`' map, up to rounding
+            (:func:`defeat.nets.feat_points.descriptors_at`).
+        """
+        if not self.has_features:
+            raise ValueError(f"checkpoint {self.source!r} has no FeatNet (model.use_features: false)")
+        size = tuple(image_size) if image_size is not None else tuple(images.shape[-2:])
+        pts = [torch.from_numpy(np.ascontiguousarray(p, np.float32)).reshape(-1, 2) for p in points]
+        desc = descriptors_at(self.model.nets["feat"], self._prepare(images, self.input_size), pts, size)
+        return [_finite("descriptors", d, self.source).cpu().numpy().astype(np.float32) for d in desc]
 
     @torch.inference_mode()
     def features(self, images: torch.Tensor, size: tuple[int, int] | None = None) -> torch.Tensor:

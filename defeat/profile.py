@@ -35,6 +35,10 @@ from .config import ConfigError, validate
 from .data.errors import DatasetError
 from .device import pick_device
 from .model import DeFeatModel
+from .nets.feat_points import descriptors_at
+
+# Keypoints a frame for the descriptors-at-points timing: the SLAM front end's default (frontend.keypoints.n).
+POINTS = 1000
 
 
 def _sync(device: torch.device) -> None:
@@ -73,12 +77,16 @@ def _output_sum(out) -> torch.Tensor:
 
 
 def profile_forward(model: DeFeatModel, size: tuple[int, int], batch: int, repeats: int, warmup: int,
-                    device: torch.device) -> dict:
+                    device: torch.device, points: int = POINTS) -> dict:
     """Bare inference passes: frames/s of DispNet + FeatNet, pairs/s of PoseNet, in the channels-last layout
-    that :class:`defeat.predict.DeFeatPredictor` runs them in (on a copy: the model keeps its layout)."""
+    that :class:`defeat.predict.DeFeatPredictor` runs them in (on a copy: the model keeps its layout); and
+    DispNet with FeatNet's descriptors at ``points`` random points a frame only (what ``slam.run`` computes,
+    :func:`defeat.nets.feat_points.descriptors_at`)."""
     nets = copy.deepcopy(model.nets).to(memory_format=torch.channels_last).eval()
     x = _inputs(batch, size, device)["images"]
     frame, other = (t.contiguous(memory_format=torch.channels_last) for t in (x[:, 1], x[:, 2]))
+    g = torch.Generator().manual_seed(1)
+    pts = [torch.rand(points, 2, generator=g) * torch.tensor([size[1] - 1.0, size[0] - 1.0]) for _ in range(batch)]
 
     @torch.inference_mode()
     def dense():
@@ -87,15 +95,23 @@ def profile_forward(model: DeFeatModel, size: tuple[int, int], batch: int, repea
             nets["feat"](frame)
 
     @torch.inference_mode()
+    def at_points():
+        nets["disp"](frame)
+        if "feat" in nets:
+            descriptors_at(nets["feat"], frame, [p.to(device) for p in pts])
+
+    @torch.inference_mode()
     def pose():
         nets["pose"](frame, other)
 
     t_dense = time_call(dense, device, repeats, warmup)
+    t_points = time_call(at_points, device, repeats, warmup)
     t_pose = time_call(pose, device, repeats, warmup)
     return {"disp_feat_fps": batch / t_dense, "pose_pairs_per_s": batch / t_pose,
-            # A VO/SLAM frame needs its dense maps and one PoseNet pair.
+            # A VO/SLAM frame needs its depth, its descriptors and one PoseNet pair.
             "all_nets_fps": batch / (t_dense + t_pose),
-            "disp_feat_s_per_batch": t_dense, "pose_s_per_batch": t_pose}
+            "disp_feat_s_per_batch": t_dense, "pose_s_per_batch": t_pose,
+            "points": points, "disp_feat_points_s_per_batch": t_points, "points_nets_fps": batch / (t_points + t_pose)}
 
 
 def profile_training(model: DeFeatModel, cfg: dict, size: tuple[int, int], batch: int, repeats: int,
@@ -291,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{res['checkpoint']} at {res['size'][0]}x{res['size'][1]} on {res['device']} "
           f"({res['torch_threads']} threads), batch {res['batch']}:")
     print(f"  DispNet+FeatNet {f['disp_feat_fps']:.2f} frames/s, PoseNet {f['pose_pairs_per_s']:.2f} pairs/s, "
-          f"all three {f['all_nets_fps']:.2f} frames/s")
+          f"all three {f['all_nets_fps']:.2f} frames/s; with FeatNet at {f['points']} points a frame "
+          f"{f['points_nets_fps']:.2f} frames/s")
     if "train" in res:
         t = res["train"]
         print(f"  training step {t['train_step_s']:.3f} s vs bare forward+backward {t['bare_fwd_bwd_s']:.3f} s "

@@ -30,7 +30,10 @@ def speed_rows(s: dict) -> list[dict]:
     if _err(s):
         return [row("speed", "DeFeat networks", "frames/s", None, _err(s))]
     size = "x".join(str(v) for v in s.get("nets_size") or [])
-    out = [row("speed", f"bare DeFeat forward (Disp+Feat+Pose) {size}", "frames/s", s.get("nets_fps"))]
+    points = s.get("profile", {}).get("forward", {}).get("points", "?")
+    out = [row("speed", f"bare DeFeat forward (Disp+Feat+Pose) {size}, dense maps", "frames/s", s.get("dense_nets_fps")),
+           row("speed", f"bare DeFeat forward {size}, FeatNet at {points} points a frame (as slam.run)", "frames/s",
+               s.get("nets_fps"))]
     for name, v in s.get("slam_defeat", {}).items():
         out.append(row("speed", f"SLAM end to end, defeat, {name}", "frames/s", v["fps"]))
         ratio = s.get("slam_over_nets", {}).get(name)

@@ -271,13 +271,16 @@ def section_speed(ctx: BenchContext, profile: dict, accuracy: dict, bare_fps=Non
         def bare_fps(size):
             # DispNet and FeatNet at the working size, PoseNet at its trained size (as slam.run runs them)
             fwd = section_profile(ctx, list(size)).get("forward", {})
-            dense = fwd.get("disp_feat_s_per_batch")
-            if dense is None or pose_s is None:
+            nets = fwd.get("disp_feat_points_s_per_batch", fwd.get("disp_feat_s_per_batch"))
+            if nets is None or pose_s is None:
                 return None
-            return ctx.cfg.profile_batch / (dense + pose_s)
+            return ctx.cfg.profile_batch / (nets + pose_s)
     res: dict = {"profile": profile}
     fwd, train = profile.get("forward", {}), profile.get("train", {})
-    res["nets_fps"] = fwd.get("all_nets_fps")
+    # slam.run's defeat front end takes FeatNet's descriptors at its keypoints only (frontend.point_descriptors):
+    # its ratio is against the same computation
+    res["nets_fps"] = fwd.get("points_nets_fps", fwd.get("all_nets_fps"))
+    res["dense_nets_fps"] = fwd.get("all_nets_fps")
     res["nets_size"] = profile.get("size")
     res["train_step_s"], res["bare_fwd_bwd_s"] = train.get("train_step_s"), train.get("bare_fwd_bwd_s")
     res["train_over_bare"] = train.get("train_over_bare")

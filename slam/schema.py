@@ -58,6 +58,9 @@ class FrontendConfig:
     # trained size (FrameFeatures.place_desc): only there do day and night descriptors agree.
     net_size: Optional[tuple[int, int]] = (192, 640)
     learned_depth: bool = False    # classical front ends: use the checkpoint's depth (only where it was trained)
+    # defeat: FeatNet's head runs only at the keypoints (defeat.nets.feat_points; the same descriptors up to
+    # rounding, no FrameFeatures.dense); false, or keypoints.method "saliency": the dense map.
+    point_descriptors: bool = True
     keypoints: KeypointConfig = field(default_factory=KeypointConfig)
     classical: ClassicalConfig = field(default_factory=ClassicalConfig)
 

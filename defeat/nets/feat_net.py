@@ -189,19 +189,24 @@ class FeatNet(nn.Module):
 
     def _paths(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The context path's and the local branch's outputs before they join, (B, n, H, W) each (None: no branch)."""
+        skip, fused = self.trunk(x)
+        local = None if self.local is None else self.local(self.local_input(x))
+        if self.fuse_at == "quarter":
+            out = _upsample_like(self.last_conv(fused), skip) + skip
+        else:
+            out = self.last_conv(_upsample_like(fused, skip)) + skip
+        return self.feature_conv(_upsample_like(out, x)), local
+
+    def trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The context path before its head (``last_conv``): the ``first_conv`` skip (B, w, H/2, W/2) and the
+        fused encoder and pyramid maps (B, 10w, H/4, W/4)."""
         # Reflection padding of the dilated 3x3 convolutions at 1/4 resolution needs maps of >= 3 pixels.
         check_image(x, "FeatNet input", multiple=1, min_size=16)
         skip = self.first_conv(x)                        # (B, w, H/2, W/2)
         raw = self.layer2(self.layer1(skip))             # (B, 2w, H/4, W/4)
         deep = self.layer4(self.layer3(raw))             # (B, 4w, H/4, W/4)
         pyramid = [_upsample_like(branch(deep), raw) for branch in self.spp_module]
-        fused = torch.cat([raw, deep, *pyramid], dim=1)    # (B, 10w, H/4, W/4)
-        if self.fuse_at == "quarter":
-            out = _upsample_like(self.last_conv(fused), skip) + skip
-        else:
-            out = self.last_conv(_upsample_like(fused, skip)) + skip
-        context = self.feature_conv(_upsample_like(out, x))
-        return context, None if self.local is None else self.local(self.local_input(x))
+        return skip, torch.cat([raw, deep, *pyramid], dim=1)    # (B, 10w, H/4, W/4)
 
     def _join(self, context: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
         if local is None:

@@ -19,7 +19,7 @@ from ..backend.place import dense_global_descriptor
 from ..geometry_est import sample_map
 from ..schema import FRONTEND_KINDS
 from ..types import FrameFeatures, Keyframe
-from .classical import ClassicalSource, FeatureSource, _learned_depth
+from .classical import ClassicalSource, FeatureSource, _learned_depth, network_depth
 from .keypoints import detect, sample_descriptors
 
 
@@ -37,7 +37,7 @@ class DeFeatSource(FeatureSource):
     has_depth = True
     has_prior = True
 
-    def __init__(self, predictor, keypoints: Optional[dict] = None) -> None:
+    def __init__(self, predictor, keypoints: Optional[dict] = None, point_descriptors: bool = True) -> None:
         if not predictor.has_features:
             raise ValueError(f"checkpoint {predictor.source!r} was trained without FeatNet (model.use_features: false); "
                              "the defeat front end needs its descriptors: use --frontend orb|sift with it, "
@@ -47,8 +47,13 @@ class DeFeatSource(FeatureSource):
         self.kp_opts.setdefault("method", "corners")
         if "cells" in self.kp_opts:
             self.kp_opts["cells"] = tuple(self.kp_opts["cells"])
+        # Keypoints found on the image need FeatNet only where they are (defeat.nets.feat_points); saliency
+        # peaks are found on the dense map itself.
+        self.point_descriptors = bool(point_descriptors) and self.kp_opts["method"] != "saliency"
 
     def extract(self, images: list[np.ndarray]) -> list[FrameFeatures]:
+        if self.point_descriptors:
+            return self._extract_at_points(images)
         depths, dense = _learned_depth(self.predictor, images)
         opts = dict(self.kp_opts)
         method = opts.pop("method")
@@ -63,6 +68,18 @@ class DeFeatSource(FeatureSource):
                                      kp_depth=sample_map(depth, kp).astype(np.float32)))
         return out
 
+    def _extract_at_points(self, images: list[np.ndarray]) -> list[FrameFeatures]:
+        """Keypoints on the images, then depth and the descriptors at those keypoints only (no dense map)."""
+        opts = dict(self.kp_opts)
+        method = opts.pop("method")
+        kps = [detect(img, None, method, **opts) for img in images]
+        depths = network_depth(self.predictor, images)
+        x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous().float()
+        descs = self.predictor.descriptors_at(x, kps, image_size=tuple(x.shape[-2:]))
+        return [FrameFeatures(keypoints=kp, descriptors=desc, kind="float", depth=depth,
+                              kp_depth=sample_map(depth, kp).astype(np.float32))
+                for kp, desc, depth in zip(kps, descs, depths)]
+
     def describe_places(self, keyframes: list[Keyframe]) -> None:
         """When the networks run above their trained size, FeatNet is run once more at the trained
         size on each new keyframe: its keypoints get ``place_desc`` from that map and the keyframe
@@ -70,13 +87,18 @@ class DeFeatSource(FeatureSource):
         and night descriptors together at the trained size; at twice the size the fine map tracks
         better but no night keyframe verified against a day one (demo town; docs/experiments.md)."""
         p = self.predictor
-        todo = [kf for kf in keyframes if kf.feats.place_desc is None and kf.image is not None]
-        if p.input_size == p.trained_size or not todo:
+        same_size = p.input_size == p.trained_size
+        # At the trained size the tracking map serves; without it (point descriptors) the global descriptor
+        # still pools the dense map, computed here for the keyframes only.
+        todo = [kf for kf in keyframes if kf.image is not None and (
+            kf.feats.global_desc is None and kf.feats.dense is None if same_size else kf.feats.place_desc is None)]
+        if not todo:
             return
         x = torch.from_numpy(np.stack([np.asarray(kf.image, np.float32) / 255.0 for kf in todo]))
         dense = p.features(x.permute(0, 3, 1, 2).contiguous(), p.trained_size).numpy().astype(np.float32)
         for kf, d in zip(todo, dense):
-            kf.feats.place_desc = sample_descriptors(d, kf.feats.keypoints, size=kf.image.shape[:2])
+            if not same_size:
+                kf.feats.place_desc = sample_descriptors(d, kf.feats.keypoints, size=kf.image.shape[:2])
             kf.feats.global_desc = dense_global_descriptor(d)
 
     def prior(self, ref_image: np.ndarray, images: list[np.ndarray]) -> Optional[np.ndarray]:
@@ -124,7 +146,7 @@ def build_source(kind: str, cfg: dict, predictor=None) -> FeatureSource:
             raise ValueError("the defeat front end needs a checkpoint: train one with `python -m defeat.train "
                              "--config configs/train/kitti07.yaml` (or synthetic_*.yaml) and pass --checkpoint PATH "
                              "(defeat/assets/demo_xdomain.pt or demo.pt is used when present), or use --frontend orb|sift|xfeat")
-        return DeFeatSource(predictor, cfg["keypoints"])
+        return DeFeatSource(predictor, cfg["keypoints"], cfg["point_descriptors"])
     if kind in ("orb", "sift"):
         c = cfg["classical"]
         return ClassicalSource(kind, c["n_features"], c["clahe"], predictor, tuple(c["cells"]), c["fast_threshold"])

@@ -49,15 +49,28 @@ def _learned_depth(predictor, images: list[np.ndarray]) -> tuple[list[np.ndarray
     the network input (keypoints and the map are then at image resolution); the descriptor map
     stays coarse, :func:`slam.frontend.keypoints.sample_descriptors` samples it in the image's frame."""
     import torch
-    import torch.nn.functional as F
 
     x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous().float()
     depth, feats = predictor.depth_and_features(x)
-    if tuple(depth.shape[-2:]) != tuple(x.shape[-2:]):
-        depth = F.interpolate(depth, size=tuple(x.shape[-2:]), mode="bilinear", align_corners=False)
-    depth = depth[:, 0].detach().cpu().numpy().astype(np.float32)
     dense = None if feats is None else list(feats.detach().cpu().numpy().astype(np.float32))
-    return list(depth), dense
+    return _depth_at_images(depth, x.shape[-2:]), dense
+
+
+def network_depth(predictor, images: list[np.ndarray]) -> list[np.ndarray]:
+    """Depth (H, W) at the images' size from one batched DispNet call (FeatNet not run)."""
+    import torch
+
+    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).contiguous().float()
+    return _depth_at_images(predictor.depth(x), x.shape[-2:])
+
+
+def _depth_at_images(depth, hw) -> list[np.ndarray]:
+    """(B, 1, h, w) network depth -> B float32 (H, W) maps at the images' size (bilinear when larger)."""
+    import torch.nn.functional as F
+
+    if tuple(depth.shape[-2:]) != tuple(hw):
+        depth = F.interpolate(depth, size=tuple(hw), mode="bilinear", align_corners=False)
+    return list(depth[:, 0].detach().cpu().numpy().astype(np.float32))
 
 
 class ClassicalSource(FeatureSource):
@@ -109,7 +122,7 @@ class ClassicalSource(FeatureSource):
     def extract(self, images: list[np.ndarray]) -> list[FrameFeatures]:
         depths = [None] * len(images)
         if self.predictor is not None and images:
-            depths, _ = _learned_depth(self.predictor, images)
+            depths = network_depth(self.predictor, images)
         out = []
         for img, depth in zip(images, depths):
             kp, desc = self._one(img)

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 from ..geometry_est import sample_map
 from ..types import FrameFeatures
-from .classical import FeatureSource, _learned_depth
+from .classical import FeatureSource, network_depth
 from .keypoints import contrast_normalise, select_spread, subpixel_refine, to_gray_u8
 
 INSTALL_HINT = 'pip install -e ".[xfeat]"'
@@ -154,7 +154,7 @@ class XFeatSource(FeatureSource):
     def extract(self, images: list[np.ndarray]) -> list[FrameFeatures]:
         depths = [None] * len(images)
         if self.predictor is not None and images:
-            depths, _ = _learned_depth(self.predictor, images)
+            depths = network_depth(self.predictor, images)
         out = []
         for (kp, desc), depth in zip(self.detect(images), depths):
             kp_depth = None if depth is None else sample_map(depth, kp).astype(np.float32)

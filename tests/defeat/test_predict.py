@@ -41,6 +41,23 @@ def test_outputs_shapes_and_ranges(checkpoint):
     assert np.allclose(T[:, 3], [0, 0, 0, 1])
 
 
+def test_depth_and_descriptors_at_points_agree_with_the_dense_outputs(checkpoint):
+    """``depth`` is depth_and_features' depth; ``descriptors_at`` is its map sampled at the points (in the
+    frame of the images given, here twice the network's size)."""
+    pred = DeFeatPredictor.from_checkpoint(checkpoint, device="cpu")
+    imgs = torch.rand(2, 3, 128, 384, generator=torch.Generator().manual_seed(3))
+    depth, feats = pred.depth_and_features(imgs)
+    assert torch.equal(pred.depth(imgs), depth)
+    pts = [np.random.default_rng(i).random((50, 2)).astype(np.float32) * [384, 128] for i in range(2)]
+    got = pred.descriptors_at(imgs, pts)
+    for g, f, p in zip(got, feats, pts):
+        assert g.dtype == np.float32 and g.shape == (50, 8)
+        grid = torch.from_numpy(np.stack([(2 * p[:, 0] + 1) / 384 - 1, (2 * p[:, 1] + 1) / 128 - 1], -1))
+        ref = torch.nn.functional.grid_sample(f[None], grid.view(1, 1, -1, 2).float(), align_corners=False,
+                                              padding_mode="border")[0, :, 0].T
+        np.testing.assert_allclose(g, torch.nn.functional.normalize(ref, dim=1).numpy(), atol=1e-5)
+
+
 def test_predictor_matches_model_directly(checkpoint):
     pred = DeFeatPredictor.from_checkpoint(checkpoint, device="cpu")
     x = torch.rand(1, 3, 64, 192)

@@ -31,7 +31,8 @@ def test_profile_json_keys_positive(checkpoint, capsys):
                  "--size", "64x128", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["size"] == [64, 128] and res["train_batch"] == 1 and res["has_features"]
-    for key in ("disp_feat_fps", "pose_pairs_per_s", "all_nets_fps", "disp_feat_s_per_batch", "pose_s_per_batch"):
+    for key in ("disp_feat_fps", "pose_pairs_per_s", "all_nets_fps", "disp_feat_s_per_batch", "pose_s_per_batch",
+                "disp_feat_points_s_per_batch", "points_nets_fps"):
         assert res["forward"][key] > 0, key
     for key in ("train_step_s", "bare_fwd_bwd_s", "train_over_bare"):
         assert res["train"][key] > 0, key

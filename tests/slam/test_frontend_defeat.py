@@ -39,7 +39,15 @@ def test_extract_samples_unit_descriptors_and_depth(predictor):
     for f in feats:
         assert f.descriptors.shape == (len(f), predictor.feat_dims) and len(f) >= 50
         assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-4)
-        assert f.depth.shape == (64, 192) and np.isfinite(f.kp_depth).all() and f.dense.shape[0] == 8
+        assert f.depth.shape == (64, 192) and np.isfinite(f.kp_depth).all() and f.dense is None
+    # FeatNet's head at the keypoints only gives what the dense map gives there
+    dense_path = DeFeatSource(predictor, {"method": "corners", "n": 200, "min_keypoints": 50},
+                              point_descriptors=False).extract(imgs)
+    for f, g in zip(feats, dense_path):
+        assert g.dense.shape[0] == 8
+        np.testing.assert_array_equal(f.keypoints, g.keypoints)
+        np.testing.assert_allclose(f.descriptors, g.descriptors, atol=1e-5)
+        np.testing.assert_allclose(f.depth, g.depth, rtol=1e-6)
     P = src.prior((imgs[0] * 255).astype(np.uint8), imgs)
     assert P.shape == (3, 4, 4) and np.allclose(P[:, 3], [0, 0, 0, 1])
     # saliency detector works on the same dense map
@@ -96,9 +104,11 @@ def test_extract_at_twice_the_network_size(predictor):
 
     rng = np.random.default_rng(1)
     img = rng.random((128, 384, 3)).astype(np.float32)
-    src = DeFeatSource(predictor, {"method": "corners", "n": 200, "min_keypoints": 50})
+    src = DeFeatSource(predictor, {"method": "corners", "n": 200, "min_keypoints": 50}, point_descriptors=False)
     f = src.extract([img])[0]
     assert f.depth.shape == (128, 384) and f.dense.shape[1:] == (64, 192)
+    at_points = DeFeatSource(predictor, {"method": "corners", "n": 200, "min_keypoints": 50}).extract([img])[0]
+    np.testing.assert_allclose(at_points.descriptors, f.descriptors, atol=1e-5)
     kp = f.keypoints
     assert (kp[:, 0] >= 0).all() and (kp[:, 0] <= 383).all() and (kp[:, 1] <= 127).all()
     # float64 bilinear on the coarse map at x = (u + 0.5) * w / W - 0.5, clamped at the border
@@ -136,8 +146,8 @@ def test_net_size_runs_the_networks_at_that_size(tmp_path):
     pred = load_predictor(path, "cpu", cfg["frontend"]["net_size"])
     seq = read_kitti_odometry(DATA / "kitti_odometry", "07")
     assert working_size(seq, cfg, pred) == (128, 384) and pred.trained_size == (64, 192)
-    f = DeFeatSource(pred, {"method": "corners", "n": 100}).extract([np.random.default_rng(0).random((128, 384, 3),
-                                                                                                     np.float32)])[0]
+    img = np.random.default_rng(0).random((128, 384, 3), np.float32)
+    f = DeFeatSource(pred, {"method": "corners", "n": 100}, point_descriptors=False).extract([img])[0]
     assert f.dense.shape == (8, 128, 384) and f.depth.shape == (128, 384)
     assert load_predictor(path, "cpu").input_size == (64, 192)
 
@@ -145,7 +155,8 @@ def test_net_size_runs_the_networks_at_that_size(tmp_path):
 def test_place_descriptors_at_the_trained_size(tmp_path):
     """Tracking above the trained size: new keyframes get place descriptors and a global descriptor from
     FeatNet run at the trained size (equal to a predictor left at that size); at the trained size the
-    tracking descriptors serve and nothing is added."""
+    tracking descriptors serve, and the global descriptor pools the dense map (computed for the keyframe when
+    the tracking features were taken at the keypoints only)."""
     from slam.backend.place import dense_global_descriptor
     from slam.frontend.keypoints import sample_descriptors
     from slam.types import Keyframe
@@ -163,9 +174,15 @@ def test_place_descriptors_at_the_trained_size(tmp_path):
     np.testing.assert_allclose(kf.feats.place_desc, sample_descriptors(coarse, f.keypoints, size=(128, 384)), atol=1e-5)
     np.testing.assert_allclose(kf.feats.global_desc, dense_global_descriptor(coarse), atol=1e-5)
     assert not np.allclose(kf.feats.place_desc, f.descriptors, atol=1e-2)  # the fine map differs
-    small = DeFeatSource(base, {"method": "corners", "n": 150})
-    g = small.extract([img[::2, ::2].astype(np.float32) / 255])[0]
-    kf2 = Keyframe(1, 1, "", np.eye(4), g, img[::2, ::2].copy(), np.eye(3))
-    small.describe_places([kf2])
-    assert kf2.feats.place_desc is None and kf2.feats.global_desc is None
-    np.testing.assert_array_equal(kf2.feats.place_descriptors, g.descriptors)
+    from slam.backend.place import keyframe_descriptor
+
+    globals_ = []
+    for at_points in (False, True):
+        small = DeFeatSource(base, {"method": "corners", "n": 150}, point_descriptors=at_points)
+        g = small.extract([img[::2, ::2].astype(np.float32) / 255])[0]
+        kf2 = Keyframe(1, 1, "", np.eye(4), g, img[::2, ::2].copy(), np.eye(3))
+        small.describe_places([kf2])
+        assert kf2.feats.place_desc is None and (kf2.feats.global_desc is not None) == at_points
+        np.testing.assert_array_equal(kf2.feats.place_descriptors, g.descriptors)
+        globals_.append(keyframe_descriptor(kf2))
+    np.testing.assert_allclose(globals_[1], globals_[0], atol=1e-5)
