@@ -55,6 +55,16 @@ def _dense(t: torch.Tensor) -> torch.Tensor:
     return t.cpu().contiguous()
 
 
+def _net_size(size: tuple[int, int] | None, what: str) -> tuple[int, int] | None:
+    """``size`` as (h, w) ints, or ValueError unless both are positive multiples of 32 (the encoders' stride)."""
+    if size is None:
+        return None
+    h, w = (int(v) for v in size)
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise ValueError(f"{what} must be two positive multiples of 32 (the encoder's stride), got {size}")
+    return h, w
+
+
 class DeFeatPredictor:
     """Load the networks once; answer batched queries at the network resolution.
 
@@ -70,6 +80,7 @@ class DeFeatPredictor:
         self.device = device
         self.source = source
         self._run_size: tuple[int, int] | None = None
+        self._depth_size: tuple[int, int] | None = None
 
     @classmethod
     def from_config(cls, cfg: dict, seed: int = 0, device: str = "cpu") -> "DeFeatPredictor":
@@ -104,13 +115,21 @@ class DeFeatPredictor:
         matches) at about (h w) / (trained h w) times the cost. PoseNet stays at the trained size:
         its pose comes from image motion in pixels, which a new size would rescale.
         """
-        if size is None:
-            self._run_size = None
-            return
-        h, w = (int(v) for v in size)
-        if h <= 0 or w <= 0 or h % 32 or w % 32:
-            raise ValueError(f"network input size must be two positive multiples of 32 (the encoder's stride), got {size}")
-        self._run_size = (h, w)
+        self._run_size = _net_size(size, "network input size")
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        """(h, w) DispNet runs at: :attr:`input_size` unless :meth:`set_depth_size` chose another."""
+        return self._depth_size or self.input_size
+
+    def set_depth_size(self, size: tuple[int, int] | None) -> None:
+        """Run DispNet at ``size`` (h, w), multiples of 32, apart from FeatNet; None: at :attr:`input_size`.
+
+        Why: a depth network trained at one size reads scale from the image's structure at that size, and
+        above it its depth can be much worse while FeatNet's finer map still matches better
+        (docs/experiments.md).
+        """
+        self._depth_size = _net_size(size, "depth network size")
 
     @property
     def has_features(self) -> bool:
@@ -130,19 +149,17 @@ class DeFeatPredictor:
 
     @torch.inference_mode()
     def depth_and_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(B, 3, H, W) in [0, 1] -> depth (B, 1, h, w) and unit descriptors (B, n, h, w) or None."""
+        """(B, 3, H, W) in [0, 1] -> depth (B, 1, h', w') at :attr:`depth_size` and unit descriptors
+        (B, n, h, w) at :attr:`input_size`, or None."""
         x = self._prepare(images, self.input_size)
-        m = self.cfg["model"]
-        _, depth = disp_to_depth(self.model.nets["disp"](x)[0], m["min_depth"], m["max_depth"])
         feats = self.model.nets["feat"](x) if self.has_features else None
-        _finite("depth", depth, self.source)
-        return _dense(depth), None if feats is None else _dense(_finite("descriptors", feats, self.source))
+        return self.depth(images), None if feats is None else _dense(_finite("descriptors", feats, self.source))
 
     @torch.inference_mode()
     def depth(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> DispNet's depth (B, 1, h, w) at :attr:`input_size`."""
+        """(B, 3, H, W) in [0, 1] -> DispNet's depth (B, 1, h, w) at :attr:`depth_size`."""
         m = self.cfg["model"]
-        _, depth = disp_to_depth(self.model.nets["disp"](self._prepare(images, self.input_size))[0],
+        _, depth = disp_to_depth(self.model.nets["disp"](self._prepare(images, self.depth_size))[0],
                                  m["min_depth"], m["max_depth"])
         return _dense(_finite("depth", depth, self.source))
 

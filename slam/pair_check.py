@@ -132,7 +132,8 @@ def run(args: argparse.Namespace) -> dict:
     if args.frontend == "defeat":
         if checkpoint is None:
             raise ValueError("the defeat front end needs --checkpoint (no defeat/assets/demo*.pt found)")
-        predictor = load_predictor(checkpoint, cfg["frontend"]["device"], cfg["frontend"]["net_size"])
+        predictor = load_predictor(checkpoint, cfg["frontend"]["device"], cfg["frontend"]["net_size"],
+                                   cfg["frontend"]["depth_size"])
     source = build_source(args.frontend, cfg["frontend"], predictor)
     seq, ids = pair_sequence(Path(args.pairs_dir))
     hw = working_size(seq, cfg, predictor)

@@ -325,7 +325,8 @@ def _main(args) -> int:
     digest = None
     if checkpoint and (frontend == "defeat" or cfg["frontend"]["learned_depth"]):
         digest = checkpoint_digest(checkpoint)  # of the weights loaded now, not of a file replaced meanwhile
-        predictor = load_predictor(checkpoint, cfg["frontend"]["device"], cfg["frontend"]["net_size"])
+        predictor = load_predictor(checkpoint, cfg["frontend"]["device"], cfg["frontend"]["net_size"],
+                                   cfg["frontend"]["depth_size"])
     elif frontend == "defeat":
         raise ValueError("the defeat front end needs a trained checkpoint and none was given "
                          "(defeat/assets/demo_xdomain.pt and demo.pt do not exist): train one with "

@@ -57,6 +57,9 @@ class FrontendConfig:
     # synthetic loop, at several times the cost (docs/experiments.md). Place recognition runs FeatNet at the
     # trained size (FrameFeatures.place_desc): only there do day and night descriptors agree.
     net_size: Optional[tuple[int, int]] = (192, 640)
+    # Where DispNet runs: "net" (at net_size, like FeatNet) or "trained" (at the checkpoint's trained size, its
+    # depth upsampled to the working size): a depth network can lose its scale cues above its trained size.
+    depth_size: Literal["net", "trained"] = "net"
     learned_depth: bool = False    # classical front ends: use the checkpoint's depth (only where it was trained)
     # defeat: FeatNet's head runs only at the keypoints (defeat.nets.feat_points; the same descriptors up to
     # rounding, no FrameFeatures.dense); false, or keypoints.method "saliency": the dense map.

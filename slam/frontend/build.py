@@ -118,9 +118,10 @@ def default_checkpoint() -> Optional[Path]:
 
 
 def load_predictor(checkpoint: Optional[str | Path], device: str = "auto",
-                   net_size: Optional[tuple[int, int]] = None):
-    """DeFeatPredictor from ``checkpoint``, its depth and descriptor networks run at ``net_size``
-    (None: the trained size); ValueError naming the file when it cannot be used."""
+                   net_size: Optional[tuple[int, int]] = None, depth_size: str = "net"):
+    """DeFeatPredictor from ``checkpoint``, its descriptor network run at ``net_size`` (None: the trained
+    size), its depth network there too (``depth_size`` "net") or at the trained size ("trained");
+    ValueError naming the file when it cannot be used."""
     from defeat.predict import DeFeatPredictor
 
     path = Path(checkpoint)
@@ -129,6 +130,9 @@ def load_predictor(checkpoint: Optional[str | Path], device: str = "auto",
                                 f"--config configs/train/kitti07.yaml` or pass --checkpoint PATH")
     pred = DeFeatPredictor.from_checkpoint(path, device=device)
     pred.set_input_size(None if net_size is None else tuple(net_size))
+    if depth_size not in ("net", "trained"):
+        raise ValueError(f"frontend.depth_size must be 'net' or 'trained', got {depth_size!r}")
+    pred.set_depth_size(pred.trained_size if depth_size == "trained" else None)
     return pred
 
 

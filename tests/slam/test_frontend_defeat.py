@@ -150,6 +150,20 @@ def test_net_size_runs_the_networks_at_that_size(tmp_path):
     f = DeFeatSource(pred, {"method": "corners", "n": 100}, point_descriptors=False).extract([img])[0]
     assert f.dense.shape == (8, 128, 384) and f.depth.shape == (128, 384)
     assert load_predictor(path, "cpu").input_size == (64, 192)
+    # frontend.depth_size "trained": DispNet at the trained size, its depth upsampled to the working size
+    cfg = load_config(None, ["frontend.net_size=[128, 384]", "frontend.depth_size=trained"])
+    pred_t = load_predictor(path, "cpu", cfg["frontend"]["net_size"], cfg["frontend"]["depth_size"])
+    assert pred_t.input_size == (128, 384) and pred_t.depth_size == (64, 192)
+    g = DeFeatSource(pred_t, {"method": "corners", "n": 100}).extract([img])[0]
+    x = torch.from_numpy(img).permute(2, 0, 1)[None]
+    small = load_predictor(path, "cpu").depth(x)
+    assert small.shape == (1, 1, 64, 192)
+    up = torch.nn.functional.interpolate(small, size=(128, 384), mode="bilinear", align_corners=False)[0, 0]
+    np.testing.assert_allclose(g.depth, up.numpy(), rtol=1e-5)
+    at_net = DeFeatSource(pred, {"method": "corners", "n": 100}).extract([img])[0]
+    np.testing.assert_allclose(g.descriptors, at_net.descriptors, atol=1e-5)  # FeatNet still at the working size
+    with pytest.raises(ValueError, match="depth_size"):
+        load_config(None, ["frontend.depth_size=half"])
 
 
 def test_place_descriptors_at_the_trained_size(tmp_path):
