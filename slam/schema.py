@@ -212,6 +212,8 @@ class PlaceConfig:
     exclude_recent: int = 15       # keyframes this close in id are neighbours, not a loop
     top_k: int = 5                 # candidates verified per query
     min_score: float = 0.5
+    # Rank retrieved keyframes with each session's mean descriptor taken out (slam.backend.place.PlaceDatabase)
+    centre_sessions: bool = False
     min_inliers: int = 25          # PnP inliers of a closure ...
     min_inlier_ratio: float = 0.3  # ... and inliers over matches (random matches reach a few %)
     ratio: float = 1.0             # mutual nearest neighbours only: day/night descriptors rarely pass Lowe's test

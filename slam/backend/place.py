@@ -73,18 +73,31 @@ def keyframe_descriptor(kf: Keyframe) -> np.ndarray:
     return np.asarray(kf.feats.global_desc, dtype=np.float32)
 
 
+MIN_CENTRED = 5  # keyframes a session needs before its mean descriptor is taken out (centre_sessions)
+
+
 class PlaceDatabase:
     """Keyframes' global descriptors, searched by cosine similarity.
 
     Entries are keyed by ``(session, kf_id)``; :meth:`keyframe` returns the stored keyframe.
+
+    Args:
+        centre_sessions: rank candidates by the cosine of descriptors less the mean of their own session
+            (the query's: of its session's keyframes stored so far, once it has :data:`MIN_CENTRED`). Why:
+            what every frame of a run shares (a descriptor's code of image position, the condition's light)
+            dominates the pooled descriptor, and it differs between a day and a night run
+            (docs/experiments.md). ``min_score`` and the returned scores stay the plain cosine.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, centre_sessions: bool = False) -> None:
         self._desc = np.zeros((0, 0), dtype=np.float32)  # (capacity, G), first len(self) rows used
         self._kfs: list[Keyframe] = []
         self._ids = np.zeros(0, dtype=np.int64)
         self._sessions: list[str] = []
         self._index: dict[tuple[str, int], int] = {}
+        self.centre_sessions = bool(centre_sessions)
+        self._sums: dict[str, np.ndarray] = {}   # per session: sum of its descriptors (float64) and their count
+        self._counts: dict[str, int] = {}
 
     def __len__(self) -> int:
         return len(self._kfs)
@@ -104,6 +117,8 @@ class PlaceDatabase:
                 grown[:n] = self._desc[:n]
             self._desc = grown
         self._desc[n] = g
+        self._sums[kf.session] = self._sums.get(kf.session, 0.0) + g.astype(np.float64)
+        self._counts[kf.session] = self._counts.get(kf.session, 0) + 1
         self._ids = np.append(self._ids, key[1])
         self._sessions.append(kf.session)
         self._kfs.append(kf)
@@ -134,16 +149,37 @@ class PlaceDatabase:
         n = len(self)
         if n == 0 or top_k <= 0:
             return []
-        scores = self._desc[:n] @ keyframe_descriptor(kf)
+        q = keyframe_descriptor(kf)
+        scores = self._desc[:n] @ q
         sess = np.array(self._sessions)
+        rank = self._centred_scores(q, kf.session, sess) if self.centre_sessions else scores
         same = sess == kf.session
         ok = ~(same & (np.abs(self._ids - int(kf.kf_id)) < max(int(exclude_recent), 1)))
         if session is not None:
             ok &= sess == session
         ok &= scores >= min_score
         cand = np.flatnonzero(ok)
-        best = cand[np.argsort(-scores[cand], kind="stable")[:top_k]]
+        best = cand[np.argsort(-rank[cand], kind="stable")[:top_k]]
         return [(int(self._ids[i]), float(scores[i])) for i in best]
+
+    def session_mean(self, session: str) -> Optional[np.ndarray]:
+        """(G,) mean descriptor of the session's stored keyframes, or None below :data:`MIN_CENTRED` of them."""
+        c = self._counts.get(session, 0)
+        return self._sums[session] / c if c >= MIN_CENTRED else None
+
+    def _centred_scores(self, q: np.ndarray, session: str, sess: np.ndarray) -> np.ndarray:
+        """(n,) cosines of the stored descriptors and ``q``, each less its session's mean (where known)."""
+        mu_q = self.session_mean(session)
+        if mu_q is None:
+            return self._desc[:len(self)] @ q
+        means = {s: self.session_mean(s) for s in set(self._sessions)}
+        rows = self._desc[:len(self)].astype(np.float64)
+        for s, mu in means.items():
+            if mu is not None:
+                rows[sess == s] -= mu
+        rows /= np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
+        qc = q - mu_q
+        return rows @ (qc / max(float(np.linalg.norm(qc)), 1e-12))
 
 
 def sequence_candidates(order: list[int], last: int, gap: int, ahead: int, window: int) -> list[int]:

@@ -30,7 +30,7 @@ class RunGraph:
         self.focal = float(K[0, 0])
         b = cfg["backend"]
         self.graph = be.PoseGraph(robust=b["robust"], robust_param=b["robust_param"])
-        self.db = pl.PlaceDatabase()
+        self.db = pl.PlaceDatabase(centre_sessions=cfg["place"]["centre_sessions"])
         self.ref_session: Optional[str] = None
         self.kfs: dict[int, Keyframe] = {}
         self.first_live: Optional[int] = None

@@ -97,6 +97,39 @@ def test_query_excludes_recent_and_filters_session():
         db.add(_kf(0, FrameFeatures(np.zeros((0, 2)), np.zeros((0, 4), np.float32), global_desc=g), session="ref"))
 
 
+def test_centred_sessions_rank_by_what_differs_between_places():
+    """Two runs of the same 8 places whose descriptors share a large per-run offset: by the plain cosine a
+    query of the night run prefers whatever place of the day run lies nearest its offset; with each run's
+    mean taken out it finds its own place. Scores and the min_score filter stay the plain cosine."""
+    rng = np.random.default_rng(0)
+    places = rng.normal(size=(8, 16))
+    day_off, night_off = rng.normal(size=16) * 4, rng.normal(size=16) * 4
+    day = _unit(places + day_off, 1).astype(np.float32)
+    night = _unit(places + night_off, 1).astype(np.float32)
+    empty = (np.zeros((0, 2)), np.zeros((0, 4), np.float32))
+    dbs = {c: PlaceDatabase(centre_sessions=c) for c in (False, True)}
+    for c, db in dbs.items():
+        for i in range(8):
+            db.add(_kf(i, FrameFeatures(*empty, global_desc=day[i]), session="day"))
+        for i in range(8):
+            db.add(_kf(i, FrameFeatures(*empty, global_desc=night[i])))
+    hits = {c: sum(db.query(_kf(i, FrameFeatures(*empty, global_desc=night[i])), top_k=1, session="day",
+                             min_score=-1)[0][0] == i for i in range(8)) for c, db in dbs.items()}
+    assert hits[True] == 8 and hits[False] < 8
+    q = _kf(2, FrameFeatures(*empty, global_desc=night[2]))
+    (k, score), = dbs[True].query(q, top_k=1, session="day", min_score=-1)
+    assert k == 2 and score == pytest.approx(float(day[2] @ night[2]), abs=1e-6)
+    assert dbs[True].query(q, top_k=8, session="day", min_score=2.0) == []
+    mu = dbs[True].session_mean("day")
+    np.testing.assert_allclose(mu, day.astype(np.float64).mean(0), atol=1e-6)
+    small = PlaceDatabase(centre_sessions=True)  # below MIN_CENTRED keyframes a session is not centred
+    for i in range(3):
+        small.add(_kf(i, FrameFeatures(*empty, global_desc=day[i]), session="day"))
+    assert small.session_mean("day") is None
+    plain = sorted(range(3), key=lambda i: -float(day[i] @ night[2]))
+    assert [k for k, _ in small.query(q, top_k=3, session="day", min_score=-1)] == plain
+
+
 # ------------------------------------------------------------------ geometric verification
 def _pose(rotvec, t) -> np.ndarray:
     T = np.eye(4)
