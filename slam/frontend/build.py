@@ -85,7 +85,9 @@ class DeFeatSource(FeatureSource):
         size on each new keyframe: its keypoints get ``place_desc`` from that map and the keyframe
         its global descriptor. Why: the cross-condition training (losses/cross_domain.py) ties day
         and night descriptors together at the trained size; at twice the size the fine map tracks
-        better but no night keyframe verified against a day one (demo town; docs/experiments.md)."""
+        better but no night keyframe verified against a day one (demo town; docs/experiments.md).
+        At the trained size the tracking descriptors serve; a keyframe tracked with point descriptors
+        (no dense map) gets its global descriptor from the map computed here."""
         p = self.predictor
         same_size = p.input_size == p.trained_size
         # At the trained size the tracking map serves; without it (point descriptors) the global descriptor
