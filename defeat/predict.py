@@ -153,14 +153,18 @@ class DeFeatPredictor:
         (B, n, h, w) at :attr:`input_size`, or None."""
         x = self._prepare(images, self.input_size)
         feats = self.model.nets["feat"](x) if self.has_features else None
-        return self.depth(images), None if feats is None else _dense(_finite("descriptors", feats, self.source))
+        depth = self._depth(x if self.depth_size == self.input_size else self._prepare(images, self.depth_size))
+        return depth, None if feats is None else _dense(_finite("descriptors", feats, self.source))
 
     @torch.inference_mode()
     def depth(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> DispNet's depth (B, 1, h, w) at :attr:`depth_size`."""
+        return self._depth(self._prepare(images, self.depth_size))
+
+    def _depth(self, x: torch.Tensor) -> torch.Tensor:
+        """Depth of an input already prepared at :attr:`depth_size`."""
         m = self.cfg["model"]
-        _, depth = disp_to_depth(self.model.nets["disp"](self._prepare(images, self.depth_size))[0],
-                                 m["min_depth"], m["max_depth"])
+        _, depth = disp_to_depth(self.model.nets["disp"](x)[0], m["min_depth"], m["max_depth"])
         return _dense(_finite("depth", depth, self.source))
 
     @torch.inference_mode()

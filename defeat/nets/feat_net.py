@@ -179,13 +179,13 @@ class FeatNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) image in [0, 1], H, W >= 16 -> (B, n, H, W) descriptors with unit L2 norm per pixel."""
-        return self._join(*self._paths(x))
+        return self.join(*self._paths(x))
 
     def forward_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """:meth:`forward`'s descriptors and the local branch's output alone, unit-normalised ((B, n, H, W);
         None without the branch)."""
         context, local = self._paths(x)
-        return self._join(context, local), None if local is None else unit_channels(local)
+        return self.join(context, local), None if local is None else unit_channels(local)
 
     def _paths(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The context path's and the local branch's outputs before they join, (B, n, H, W) each (None: no branch)."""
@@ -208,7 +208,9 @@ class FeatNet(nn.Module):
         pyramid = [_upsample_like(branch(deep), raw) for branch in self.spp_module]
         return skip, torch.cat([raw, deep, *pyramid], dim=1)    # (B, 10w, H/4, W/4)
 
-    def _join(self, context: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
+    def join(self, context: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
+        """The two paths' outputs joined into unit descriptors along dim 1: (B, n, H, W) maps, or (P, n) rows of
+        them (:func:`defeat.nets.feat_points.descriptors_at`)."""
         if local is None:
             return unit_channels(context)
         if self.local_mix > 0:

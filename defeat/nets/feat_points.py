@@ -43,7 +43,7 @@ def descriptors_at(net: FeatNet, x: torch.Tensor, points: list[torch.Tensor],
     b, uy, ux, inverse, w4 = _full_res_taps(points, (H, W), (ih, iw), x.device)
     context = _context_at(net, skip, fused, (H, W), b, uy, ux)             # (P, n)
     local = None if net.local is None else _local_at(net.local, net.local_input(x), b, uy, ux)
-    desc = _joined(net, context, local)
+    desc = net.join(context, local)                                        # (P, n) unit rows
     out = F.normalize(_weighted_rows(desc, inverse, w4), dim=1)           # (sum M_b, n)
     return list(out.split([len(p) for p in points]))
 
@@ -59,13 +59,7 @@ def _full_res_taps(points: list[torch.Tensor], hw: tuple[int, int], image_hw: tu
     # grid_sample(align_corners=False, padding_mode="border") at x = (2u + 1) / iw - 1: map coordinate, clamped
     X = ((pts[:, 0] + 0.5) * (W / iw) - 0.5).clamp(0, W - 1)
     Y = ((pts[:, 1] + 0.5) * (H / ih) - 0.5).clamp(0, H - 1)
-    x0, y0 = X.floor(), Y.floor()
-    fx, fy = X - x0, Y - y0
-    x0, y0 = x0.long(), y0.long()
-    x1, y1 = (x0 + 1).clamp(max=W - 1), (y0 + 1).clamp(max=H - 1)
-    ys = torch.stack([y0, y0, y1, y1], 1)
-    xs = torch.stack([x0, x1, x0, x1], 1)
-    w4 = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    ys, xs, w4 = _four_taps(Y, H, X, W)
     ub, uy, ux, inverse = _unique_pixels(bi[:, None].expand_as(ys), ys, xs, hw)
     return ub, uy, ux, inverse, w4
 
@@ -73,12 +67,18 @@ def _full_res_taps(points: list[torch.Tensor], hw: tuple[int, int], image_hw: tu
 def _ac_taps(y: torch.Tensor, x: torch.Tensor, out_hw: tuple[int, int], in_hw: tuple[int, int]):
     """For pixels (y, x) of an (out_h, out_w) map upsampled bilinearly with align_corners=True from
     (in_h, in_w): their four source pixels ((P, 4) y, (P, 4) x) and weights (P, 4)."""
-    def axis(v, n_out, n_in):
-        s = v.to(torch.float32) * ((n_in - 1) / (n_out - 1) if n_out > 1 else 0.0)
-        v0 = s.floor().long().clamp(0, n_in - 1)
-        return v0, (v0 + 1).clamp(max=n_in - 1), s - v0
-    y0, y1, fy = axis(y, out_hw[0], in_hw[0])
-    x0, x1, fx = axis(x, out_hw[1], in_hw[1])
+    def src(v, n_out, n_in):
+        return v.to(torch.float32) * ((n_in - 1) / (n_out - 1) if n_out > 1 else 0.0)
+    return _four_taps(src(y, out_hw[0], in_hw[0]), in_hw[0], src(x, out_hw[1], in_hw[1]), in_hw[1])
+
+
+def _four_taps(Y: torch.Tensor, h: int, X: torch.Tensor, w: int):
+    """Bilinear taps of (P,) map coordinates (Y, X) in [0, h - 1] x [0, w - 1]: (P, 4) rows, (P, 4) columns
+    (the next pixel clamped to the map) and (P, 4) weights."""
+    y0, x0 = Y.floor(), X.floor()
+    fy, fx = Y - y0, X - x0
+    y0, x0 = y0.long().clamp(0, h - 1), x0.long().clamp(0, w - 1)
+    y1, x1 = (y0 + 1).clamp(max=h - 1), (x0 + 1).clamp(max=w - 1)
     ys = torch.stack([y0, y0, y1, y1], 1)
     xs = torch.stack([x0, x1, x0, x1], 1)
     return ys, xs, torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
@@ -143,15 +143,6 @@ def _local_at(branch: nn.Sequential, inp: torch.Tensor, b, y, x) -> torch.Tensor
 def _block_at(block: ConvBlock, value_at, hw: tuple[int, int]):
     """``value_at(b, y, x)`` of a 3x3 ConvBlock's output, from that of its input."""
     return lambda b, y, x: _conv_block_at(block, value_at, b, y, x, hw)
-
-
-def _joined(net: FeatNet, context: torch.Tensor, local: torch.Tensor | None) -> torch.Tensor:
-    """:meth:`FeatNet._join` for (P, n) rows of the context path and of the local branch (or None)."""
-    if local is None:
-        return F.normalize(context, dim=1)
-    if net.local_mix > 0:
-        return F.normalize(F.normalize(context, dim=1) + net.local_mix * F.normalize(local, dim=1), dim=1)
-    return F.normalize(context + local, dim=1)
 
 
 def _unique_pixels(b: torch.Tensor, y: torch.Tensor, x: torch.Tensor, hw: tuple[int, int]):

@@ -152,7 +152,7 @@ class PlaceDatabase:
         q = keyframe_descriptor(kf)
         scores = self._desc[:n] @ q
         sess = np.array(self._sessions)
-        rank = self._centred_scores(q, kf.session, sess) if self.centre_sessions else scores
+        rank = self._centred_scores(q, kf.session, sess, scores) if self.centre_sessions else scores
         same = sess == kf.session
         ok = ~(same & (np.abs(self._ids - int(kf.kf_id)) < max(int(exclude_recent), 1)))
         if session is not None:
@@ -167,11 +167,12 @@ class PlaceDatabase:
         c = self._counts.get(session, 0)
         return self._sums[session] / c if c >= MIN_CENTRED else None
 
-    def _centred_scores(self, q: np.ndarray, session: str, sess: np.ndarray) -> np.ndarray:
-        """(n,) cosines of the stored descriptors and ``q``, each less its session's mean (where known)."""
+    def _centred_scores(self, q: np.ndarray, session: str, sess: np.ndarray, plain: np.ndarray) -> np.ndarray:
+        """(n,) cosines of the stored descriptors and ``q``, each less its session's mean (where known);
+        ``plain`` (the cosines without) while the query's session is too small to centre."""
         mu_q = self.session_mean(session)
         if mu_q is None:
-            return self._desc[:len(self)] @ q
+            return plain
         means = {s: self.session_mean(s) for s in set(self._sessions)}
         rows = self._desc[:len(self)].astype(np.float64)
         for s, mu in means.items():
