@@ -114,7 +114,7 @@ def _context_at(net: FeatNet, skip: torch.Tensor, fused: torch.Tensor, full: tup
         last = lambda qb, qy, qx: block(qb, qy, qx) @ kernel
         out_at = lambda hb, hy, hx: _upsampled_at(last, hb, hy, hx, half, quarter) + skip_at(hb, hy, hx)
     else:                                                                # out = last_conv(up(fused)) + skip
-        # Upsampled densely: the 3x3 windows of the needed pixels cover about half of the map, and one
+        # Upsampled densely: the 3x3 windows of the needed pixels cover much of the half-resolution map, and one
         # interpolation of the whole map costs less than gathering and weighting four rows for each of those.
         block = _block_at(head.block, _rows(F.interpolate(fused, size=half, mode="bilinear", align_corners=True)), half)
         out_at = lambda hb, hy, hx: block(hb, hy, hx) @ kernel + skip_at(hb, hy, hx)
@@ -131,8 +131,8 @@ def _rows(t: torch.Tensor):
 
 def _local_at(branch: nn.Sequential, inp: torch.Tensor, b, y, x) -> torch.Tensor:
     """(P, n) the local branch (three 3x3 ConvBlocks and a 1x1 convolution, full resolution) at pixels (b, y, x)
-    of its (B, C, H, W) input: each block is evaluated at the union of the windows the next one reads, so
-    about 3 % of the map for a thousand keypoints at 192x640. The first block (from one or two channels)
+    of its (B, C, H, W) input: each block is evaluated at the union of the windows the next one reads, a
+    small part of a full-resolution map. The first block (from one or two channels)
     runs densely: gathered, its rows are too narrow for the products to pay."""
     hw = tuple(inp.shape[-2:])
     first = _rows(branch.block1(inp).contiguous(memory_format=torch.channels_last))
