@@ -49,7 +49,9 @@ def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:
 
 
 def make_checkpoint(cfg: dict, step: int, model_state: dict, optimizer_state: dict | None = None,
-                    scheduler_state: dict | None = None, extra: dict | None = None) -> dict:
+                    scheduler_state: dict | None = None, extra: dict | None = None,
+                    ema_state: dict | None = None) -> dict:
+    """A checkpoint dict; ``ema_state`` is the run's weight average (:mod:`defeat.ema`), if it keeps one."""
     return {
         "format": FORMAT,
         "version": __version__,
@@ -59,6 +61,7 @@ def make_checkpoint(cfg: dict, step: int, model_state: dict, optimizer_state: di
         "optimizer": optimizer_state,
         "scheduler": scheduler_state,
         "extra": extra or {},
+        "ema": ema_state,
     }
 
 
@@ -73,13 +76,19 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a DeFeat-SLAM checkpoint (expected format {FORMAT!r})")
-    if not isinstance(ckpt.get("model"), dict) or not all(isinstance(v, torch.Tensor) for v in ckpt["model"].values()):
-        raise CheckpointError(f"{path}: 'model' is not a dict of tensors (damaged checkpoint)")
+    for key in ("model", "ema"):
+        state = ckpt.get(key)
+        if key == "ema" and state is None:   # no weight average kept (and checkpoints from before it)
+            continue
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+            raise CheckpointError(f"{path}: {key!r} is not a dict of tensors (damaged checkpoint)")
     try:
         ckpt["config"] = validate(ckpt["config"])
     except (ConfigError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: its config is invalid for this version: {exc}") from None
     check_finite_weights(ckpt["model"], path)
+    if ckpt.get("ema") is not None:
+        check_finite_weights(ckpt["ema"], path)
     return ckpt
 
 

@@ -191,6 +191,9 @@ class OptimConfig:
     keep_checkpoints: int = 3
     amp: bool = False                   # CUDA only: bfloat16/float16 autocast
     grad_clip: float = 0.0              # 0: off
+    # > 0: also keep an exponential moving average of the weights (defeat.ema), saved in every checkpoint
+    # and what defeat.export writes by default; 0: none.
+    ema_decay: float = 0.0
     # Steps over which the learning rate ramps up from zero when a resumed run's Adam moments start afresh
     # (a state packed with --moments none): bias-corrected, Adam's first steps move every weight by about
     # the full learning rate, whatever its gradient's noise (0: no ramp; a fresh run never ramps).

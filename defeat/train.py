@@ -33,6 +33,7 @@ from .config import load_config
 from .data.aligned import AlignedPairs
 from .data.split_triplets import SplitTriplets, kitti_raw_root
 from .device import pick_device
+from .ema import WeightAverage
 from .data.triplets import TripletSet, batch_indices, color_jitter, step_generator
 from .model import DeFeatModel
 
@@ -120,13 +121,18 @@ class Trainer:
         self.step = 0
         self.bad_steps = 0
         self.moments_since = 0   # the step Adam's moments started from zero (0: a fresh run)
+        self.ema = WeightAverage(self.module, t["ema_decay"]) if t["ema_decay"] > 0 else None
+        self.ema_since = 0       # the step the weight average started from the live weights
         self.warmup_pool = warmup_pool(cfg, data)
 
     # -- checkpoints -------------------------------------------------------------------
     def checkpoint(self) -> dict:
+        extra = {"bad_steps": self.bad_steps, "moments_since": self.moments_since}
+        if self.ema is not None:
+            extra["ema_since"] = self.ema_since
         return make_checkpoint(self.cfg, self.step, self.module.state_dict(), self.opt.state_dict(),
-                               self.sched.state_dict(), {"bad_steps": self.bad_steps,
-                                                         "moments_since": self.moments_since})
+                               self.sched.state_dict(), extra,
+                               ema_state=self.ema.state_dict() if self.ema is not None else None)
 
     def save(self) -> None:
         if self.rank != 0:
@@ -158,6 +164,12 @@ class Trainer:
         self.bad_steps = int(ck["extra"].get("bad_steps", 0))
         # a state packed without Adam's moments restarts them here
         self.moments_since = self.step if not self.opt.state else int(ck["extra"].get("moments_since", 0))
+        if self.ema is not None:   # a run that had no average starts one here
+            self.ema.reset(self.module)
+            self.ema_since = self.step
+            if ck.get("ema") is not None:
+                self.ema.load(ck["ema"], path)
+                self.ema_since = int(ck["extra"].get("ema_since", 0))
 
     def follow_config_schedule(self) -> None:
         """Make a resumed schedule the config's: ``--set train.lr=...`` (or ``lr_decay_steps``, ``lr_decay``) on
@@ -242,6 +254,8 @@ class Trainer:
         for g, lr in zip(self.opt.param_groups, scheduled):  # exactly as scheduled: StepLR builds on it
             g["lr"] = lr
         self.sched.step()
+        if self.ema is not None:
+            self.ema.update(self.module)
         self.bad_steps = 0
         logged = {"loss": loss.item()} | ({"lr_scale": scale} if scale < 1 else {})
         logged.update({k: float(out[k].detach()) for k in TERMS if k in out})
@@ -361,6 +375,7 @@ _RANGES = (
     ("train.ckpt_every", lambda v: v >= 1, "an integer >= 1"),
     ("train.keep_checkpoints", lambda v: v >= 0, "an integer >= 0 (0: keep all)"),
     ("train.grad_clip", lambda v: v >= 0, "a finite number >= 0 (0: off)"),
+    ("train.ema_decay", lambda v: 0 <= v < 1, "a number in [0, 1) (0: no weight average)"),
     ("train.max_bad_steps", lambda v: v >= 1, "an integer >= 1"),
     ("train.restart_warmup", lambda v: v >= 0, "an integer >= 0 (0: no ramp)"),
     ("data.frame_gap", lambda v: v >= 1, "an integer >= 1"),

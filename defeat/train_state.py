@@ -78,6 +78,8 @@ def pack(run: Path, out: Path, moments: str = "bfloat16", weights: str = "float3
             files[name] = (run / name).read_text()
     if weights == "float16":
         ck["model"] = _cast_floats(ck["model"], torch.float16)
+        if ck.get("ema") is not None:
+            ck["ema"] = _cast_floats(ck["ema"], torch.float16)
     ck["extra"] = {**ck["extra"], "packed_files": files, "packed_weights": weights}
     save_atomic(ck, out)
     return {"step": ck["step"], "bytes": out.stat().st_size}
@@ -97,6 +99,8 @@ def unpack(state: Path, run: Path, force: bool = False) -> dict:
     ck["optimizer"] = _cast_moments(ck["optimizer"], torch.float32)
     if ck["extra"].pop("packed_weights", "float32") != "float32":
         ck["model"] = _cast_floats(ck["model"], torch.float32)
+        if ck.get("ema") is not None:
+            ck["ema"] = _cast_floats(ck["ema"], torch.float32)
     files = ck["extra"].pop("packed_files", {})
     run.mkdir(parents=True, exist_ok=True)
     for name, text in files.items():
@@ -141,7 +145,7 @@ def without_features(ck: dict) -> dict:
     optimizer = _optimizer_by_name(ck["optimizer"], names, [n for n in names if not n.startswith(FEAT)])
     model = {k: v for k, v in ck["model"].items() if not k.startswith(FEAT)}
     config = {**cfg, "model": {**cfg["model"], "use_features": False}}
-    return {**ck, "config": config, "model": model, "optimizer": optimizer}
+    return {**ck, "config": config, "model": model, "optimizer": optimizer, "ema": None}
 
 
 POSE = "nets.pose."
@@ -181,7 +185,8 @@ def grown(ck: dict, model_keys: dict, new_pose: bool = False) -> dict:
                                      for m, t in optimizer["state"][j].items()}
     if not new_pose:
         _rescale_pose_output(state, optimizer, new, cfg["model"], config["model"])
-    return {**ck, "config": config, "model": state, "optimizer": optimizer}
+    # the weight average of the old networks is dropped: the branch's run starts its own on --resume
+    return {**ck, "config": config, "model": state, "optimizer": optimizer, "ema": None}
 
 
 # PoseNet's last layer: rows 0:3 give the rotation (times model.pose_rot_scale), rows 3:6 the translation.

@@ -86,3 +86,7 @@ train:
   max_steps: 40000
   ckpt_every: 200
   log_every: 10
+  # From step 15687 of the committed run: the exported model is the moving average of the weights over about
+  # the last 1000 steps. At this learning rate the depth of successive checkpoints swings by a few hundredths
+  # on the towns the run never sees (docs/experiments.md, "the early learning-rate step").
+  ema_decay: 0.999

@@ -496,3 +496,49 @@ def test_pose_alignment_trains_and_logs_its_terms(tmp_path, data_root):
                       "loss.pose_align_levels=[4,2]", "loss.pose_align_iters=2")) == 0
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert all(r["pose_align"] >= 0 and 0 < r["align_cost_ratio"] <= 1 for r in rows)
+
+
+def test_weight_average_resumes_exactly_and_is_what_export_writes(straight_run, tmp_path, data_root):
+    """train.ema_decay: a killed run resumes its average bit for bit; export writes the average by default and
+    the live weights on request; a run that had none starts one at the step it resumes from."""
+    from defeat.export import main as export_main
+
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main(_args(whole, data_root, 4, "train.ema_decay=0.5")) == 0
+    assert main(_args(killed, data_root, 3, "train.ema_decay=0.5")) == 0
+    ck = killed / "checkpoints"
+    shutil.copy(ck / "step_0000002.pt", ck / "last.pt")
+    assert main(_args(killed, data_root, 4, "train.ema_decay=0.5") + ["--resume"]) == 0
+    a, b = _state(whole / "checkpoints" / "last.pt"), _state(ck / "last.pt")
+    assert a["extra"]["ema_since"] == b["extra"]["ema_since"] == 0
+    assert all(torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"])
+    assert any(not torch.equal(a["ema"][k], a["model"][k]) for k in a["model"] if a["model"][k].is_floating_point())
+
+    avg, live = tmp_path / "avg.pt", tmp_path / "live.pt"
+    assert export_main(["--run", str(whole), "--out", str(avg)]) == 0
+    assert export_main(["--run", str(whole), "--out", str(live), "--weights", "live"]) == 0
+    ea, el = _state(avg), _state(live)
+    assert ea["extra"]["weights"] == "average" and el["extra"]["weights"] == "live"
+    assert all(torch.equal(ea["model"][k], a["ema"][k]) for k in a["ema"])
+    assert all(torch.equal(el["model"][k], a["model"][k]) for k in a["model"])
+    assert export_main(["--run", str(straight_run), "--out", str(tmp_path / "x.pt"), "--weights", "average"]) != 0
+
+    later = tmp_path / "later"
+    shutil.copytree(straight_run, later)      # 4 steps without an average
+    assert main(_args(later, data_root, 5, "train.ema_decay=0.5") + ["--resume"]) == 0
+    c = _state(later / "checkpoints" / "last.pt")
+    assert c["extra"]["ema_since"] == 4 and c["ema"].keys() == c["model"].keys()
+
+
+def test_packed_state_carries_the_weight_average(tmp_path, data_root):
+    from defeat.train_state import main as state_main
+
+    run, packed, moved = tmp_path / "run", tmp_path / "state.pt", tmp_path / "moved"
+    assert main(_args(run, data_root, 2, "train.ema_decay=0.9")) == 0
+    assert state_main(["pack", "--run", str(run), "--out", str(packed), "--weights", "float16"]) == 0
+    assert all(v.dtype != torch.float32 for v in _state(packed)["ema"].values())
+    assert state_main(["unpack", "--state", str(packed), "--run", str(moved)]) == 0
+    src, back = _state(run / "checkpoints" / "last.pt")["ema"], _state(moved / "checkpoints" / "last.pt")["ema"]
+    for k, v in src.items():
+        assert torch.equal(back[k], v.half().float() if v.is_floating_point() else v), k
+    assert main(_args(moved, data_root, 3, "train.ema_decay=0.9") + ["--resume"]) == 0
