@@ -29,7 +29,8 @@ correction from zero, as a fresh Adam at the run's learning rate, on the exact w
 ``metrics.jsonl`` and ``run.json`` travel inside it, so the log of the whole run survives across machines.
 ``--weights float16`` also stores the weights and BatchNorm statistics in float16 (half the file again; unpack
 returns them to float32): the resumed run starts from weights rounded to 11 significant bits, a perturbation
-far below one training step's, for a history that must stay small.
+far below one training step's, for a history that must stay small. The weight average (``train.ema_decay``)
+travels in the weights' precision; ``--average none`` leaves it out and the resumed run starts a new one.
 """
 from __future__ import annotations
 
@@ -58,10 +59,15 @@ def _cast_floats(state: dict, dtype: torch.dtype) -> dict:
     return {k: (v.to(dtype) if v.is_floating_point() else v) for k, v in state.items()}
 
 
-def pack(run: Path, out: Path, moments: str = "bfloat16", weights: str = "float32") -> dict:
+def pack(run: Path, out: Path, moments: str = "bfloat16", weights: str = "float32", average: str = "keep") -> dict:
     """Write ``run``'s last checkpoint, log and run record to ``out``, Adam's moments in bfloat16 or (``moments``
-    "none") left out, the weights in float32 or float16; returns a summary."""
+    "none") left out, the weights in float32 or float16, the weight average kept or (``average`` "none") left
+    out (the resumed run starts a new one); returns a summary."""
     ck = load_checkpoint(run / "checkpoints" / "last.pt")
+    if average not in ("keep", "none"):
+        raise CheckpointError(f"average {average!r}: expected 'keep' or 'none'")
+    if average == "none":
+        ck["ema"] = None
     if weights not in ("float32", "float16"):
         raise CheckpointError(f"weights {weights!r}: expected 'float32' or 'float16'")
     if ck["optimizer"] is None:
@@ -284,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="Adam's moments in bfloat16 (default), or none: the resumed run restarts them")
     a.add_argument("--weights", choices=("float32", "float16"), default="float32",
                    help="the weights exactly (default), or rounded to float16 for a smaller file")
+    a.add_argument("--average", choices=("keep", "none"), default="keep",
+                   help="the weight average (train.ema_decay), or none: the resumed run starts a new one")
     b = sub.add_parser("unpack", help="compact state file -> run folder, ready for --resume")
     b.add_argument("--state", required=True)
     b.add_argument("--run", required=True)
@@ -300,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         if args.cmd == "pack":
-            info = pack(Path(args.run), Path(args.out), args.moments, args.weights)
+            info = pack(Path(args.run), Path(args.out), args.moments, args.weights, args.average)
             print(f"packed step {info['step']} of {args.run} into {args.out} ({info['bytes'] / 1e6:.1f} MB)")
         elif args.cmd == "grow":
             keys = _model_keys(args.set)

@@ -542,3 +542,6 @@ def test_packed_state_carries_the_weight_average(tmp_path, data_root):
     for k, v in src.items():
         assert torch.equal(back[k], v.half().float() if v.is_floating_point() else v), k
     assert main(_args(moved, data_root, 3, "train.ema_decay=0.9") + ["--resume"]) == 0
+    small = tmp_path / "small.pt"
+    assert state_main(["pack", "--run", str(run), "--out", str(small), "--weights", "float16", "--average", "none"]) == 0
+    assert _state(small)["ema"] is None and small.stat().st_size < 0.8 * packed.stat().st_size
