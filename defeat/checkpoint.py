@@ -122,19 +122,26 @@ def check_compatible(ckpt_cfg: dict, cfg: dict, path: str | Path) -> None:
         raise IncompatibleCheckpoint(f"{path} was trained with a different network config: " + "; ".join(diffs))
 
 
-def load_model_state(model: torch.nn.Module, state: dict, path: str | Path) -> None:
-    """``load_state_dict`` with a message that names missing and unexpected keys."""
+def check_state_fits(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor], path: str | Path,
+                     what: str = "state dict") -> None:
+    """Raise :class:`IncompatibleCheckpoint` naming the first differing shape, or the missing and unexpected
+    keys, where ``state`` (the checkpoint's ``what``) does not fit ``own`` (the networks' state dict)."""
     unexpected = []
-    own = model.state_dict()
     for k, v in state.items():
         if k not in own:
             unexpected.append(k)
         elif own[k].shape != v.shape:
-            raise IncompatibleCheckpoint(f"{path}: parameter {k} has shape {tuple(v.shape)}, "
-                                  f"the model expects {tuple(own[k].shape)} (incompatible config)")
+            raise IncompatibleCheckpoint(f"{path}: {k} of the {what} has shape {tuple(v.shape)}, "
+                                         f"the networks expect {tuple(own[k].shape)} (incompatible config)")
     missing = [k for k in own if k not in state]
     if missing or unexpected:
-        raise IncompatibleCheckpoint(f"{path}: incompatible parameters (missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise IncompatibleCheckpoint(f"{path}: the {what} does not fit the networks "
+                                     f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+
+
+def load_model_state(model: torch.nn.Module, state: dict, path: str | Path) -> None:
+    """``load_state_dict`` with a message that names missing and unexpected keys."""
+    check_state_fits(model.state_dict(), state, path)
     model.load_state_dict(state)
 
 

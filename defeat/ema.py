@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import CheckpointError
+from .checkpoint import check_state_fits
 
 
 class WeightAverage:
@@ -30,32 +30,27 @@ class WeightAverage:
 
     def reset(self, module: torch.nn.Module) -> None:
         """Start the average again from ``module``'s current weights."""
+        live = module.state_dict()
+        self._floats = [k for k, v in live.items() if v.is_floating_point()]
+        self._counters = [k for k, v in live.items() if not v.is_floating_point()]
         self.state = {k: v.detach().clone().float() if v.is_floating_point() else v.detach().clone()
-                      for k, v in module.state_dict().items()}
+                      for k, v in live.items()}
 
     @torch.no_grad()
     def update(self, module: torch.nn.Module) -> None:
         """One step of the average towards ``module``'s current weights."""
         live = module.state_dict()
-        floats = [k for k, v in self.state.items() if v.is_floating_point()]
-        torch._foreach_lerp_([self.state[k] for k in floats], [live[k].float() for k in floats], 1.0 - self.decay)
-        for k, v in self.state.items():
-            if not v.is_floating_point():
-                v.copy_(live[k])
+        torch._foreach_lerp_([self.state[k] for k in self._floats], [live[k].float() for k in self._floats],
+                             1.0 - self.decay)
+        for k in self._counters:
+            self.state[k].copy_(live[k])
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The averaged weights, keyed as ``module.state_dict()`` (a copy: saving it never aliases live state)."""
         return {k: v.clone() for k, v in self.state.items()}
 
     def load(self, state: dict[str, torch.Tensor], path: str | Path) -> None:
-        """Continue from a saved average; its keys and shapes must be the module's."""
-        if state.keys() != self.state.keys():
-            missing = sorted(self.state.keys() - state.keys())[:3]
-            extra = sorted(state.keys() - self.state.keys())[:3]
-            raise CheckpointError(f"{path}: its weight average does not fit the networks "
-                                  f"(missing {missing}, unexpected {extra})")
+        """Continue from a saved average; its keys and shapes must be the module's (else IncompatibleCheckpoint)."""
+        check_state_fits(self.state, state, path, "weight average")
         for k, v in state.items():
-            if v.shape != self.state[k].shape:
-                raise CheckpointError(f"{path}: weight average {k} has shape {tuple(v.shape)}, "
-                                      f"the networks {tuple(self.state[k].shape)}")
             self.state[k] = v.to(self.state[k].device, self.state[k].dtype).clone()
