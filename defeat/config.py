@@ -175,6 +175,15 @@ class LossConfig:
     # with that length differentiable in PoseNet's: the depth's scale stays tied to PoseNet's, which learns slowly.
     # Free (False), the translation takes the length the depth implies and the depth drifts to flat (docs/experiments.md).
     pose_align_keep_norm: bool = True
+    # Two-view geometry as the pose the photometric loss and the contrastive positives warp with (defeat.pose_teacher):
+    # the rotation and the translation's direction from the essential matrix of the two frames' SIFT matches, the
+    # length PoseNet's (differentiable, so the depth's scale stays the networks' own); PoseNet's pose where a pair
+    # has too few inliers. PoseNet gives a turn a fixed few degrees and its direction is off, and DispNet trained
+    # on such poses stays far from what it reaches on right ones (docs/experiments.md, "A teacher for PoseNet").
+    # pose_teacher_weight: PoseNet's pull towards it (mean smooth-L1 flow difference, px), so that PoseNet itself
+    # learns the turns. Self-supervised: the frames and intrinsics only; "none": off (the paper's objective).
+    pose_teacher: Literal["none", "essential"] = "none"
+    pose_teacher_weight: float = 0.0
     compile: bool = False               # torch.compile Psi and the contrastive hinge (a C++ compiler; else eager)
 
 
@@ -259,7 +268,13 @@ def validate(cfg: dict) -> dict:
     for key in ("known_warp_polarity", "known_warp_shadows", "known_warp_materials"):
         if not 0.0 <= out["loss"][key] <= 1.0:
             raise ConfigError(f"config key 'loss.{key}' is a chance in [0, 1], got {out['loss'][key]}")
-    for key in ("pose_cycle_weight", "pose_unmasked_weight"):
+    if out["loss"]["pose_teacher"] != "none" and d["split"] is not None:
+        raise ConfigError("config key 'loss.pose_teacher' matches each sequence's frames once, before training; "
+                          "a data.split is read per batch: train on data.sequences instead")
+    if out["loss"]["pose_teacher_weight"] > 0 and out["loss"]["pose_teacher"] == "none":
+        raise ConfigError("config key 'loss.pose_teacher_weight' > 0 pulls PoseNet towards the teacher's poses: "
+                          "it needs loss.pose_teacher=essential")
+    for key in ("pose_cycle_weight", "pose_unmasked_weight", "pose_teacher_weight"):
         if out["loss"][key] < 0:
             raise ConfigError(f"config key 'loss.{key}' must be >= 0, got {out['loss'][key]}")
     if out["loss"]["layout_weight"] < 0:

@@ -63,7 +63,7 @@ class DeFeatModel(nn.Module):
     def forward(self, images: torch.Tensor | None, K: torch.Tensor | None, net_in: torch.Tensor | None = None,
                 generator: torch.Generator | None = None,
                 cross: dict[str, torch.Tensor] | None = None, step: int | None = None,
-                light: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                light: torch.Tensor | None = None, teacher: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Loss terms of a batch of triplets.
 
         Args:
@@ -76,6 +76,8 @@ class DeFeatModel(nn.Module):
             step: the training step, for ``loss.feat_warp_warmup`` (None: warm-up over).
             light: (B, 1, h, w) divisor of the frames the photometric terms compare (``data.camera_light``: the
                 light that moves with the camera), or None.
+            teacher: (B, 2, 4, 4) the two-view teacher's ``T_{t-k}_t`` and ``T_{t+k}_t`` (``loss.pose_teacher``;
+                NaN where a pair has none), or None.
         Returns:
             the objective's dict ("loss", "photo", "smooth", "feat_warp", "contrastive", ...), with
             "cross_domain" (unweighted) when ``cross`` is given and "known_warp" (unweighted) when
@@ -123,7 +125,8 @@ class DeFeatModel(nn.Module):
             warped = f[3 * B:]
         scale = 1.0 if step is None or step >= lc.feat_warp_warmup else 0.0
         out = defeat_objective(frames, disps, poses, K, feats, lc, generator=generator, feat_warp_scale=scale,
-                               warp_feats=warp_feats)
+                               warp_feats=warp_feats,
+                               teacher=None if teacher is None else {-1: teacher[:, 0], 1: teacher[:, 1]})
         if known:
             out["known_warp"] = known_warp_contrastive(
                 feats[0], warped, M, lc.max_positives, lc.n_negatives, lc.margin, lc.mining, lc.local_radius,

@@ -38,7 +38,7 @@ from .data.triplets import TripletSet, batch_indices, color_jitter, step_generat
 from .model import DeFeatModel
 
 TERMS = ("photo", "smooth", "feat_warp", "contrastive", "known_warp", "layout", "pose_cycle", "pose_unmasked",
-         "pose_align", "cross_domain")
+         "pose_align", "pose_teacher", "cross_domain")
 
 
 def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets | None:
@@ -58,7 +58,13 @@ def build_data(cfg: dict, data_root: str | None) -> TripletSet | SplitTriplets |
         if d["max_frames"]:
             idx = idx[: d["max_frames"]]
         seqs.append(seq.subset(idx) if len(idx) != len(seq) else seq)
-    return TripletSet(seqs, tuple(d["size"]), d["frame_gap"], light=d["camera_light"])
+    teacher = None
+    if cfg["loss"]["pose_teacher"] == "essential":
+        from .data.registry import cache_root
+        from .pose_teacher import cached_teacher
+
+        teacher = [cached_teacher(s, d["frame_gap"], cache_root() / "pose_teacher")[0] for s in seqs]
+    return TripletSet(seqs, tuple(d["size"]), d["frame_gap"], light=d["camera_light"], teacher=teacher)
 
 
 def split_data(d: dict, data_root: str | None) -> SplitTriplets:
@@ -233,7 +239,7 @@ class Trainer:
         amp = self.cfg["train"]["amp"] and self.device.type == "cuda"
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
             out = self.model(b["images"], b["K"], b["net_in"], generator=g, cross=self.cross_batch(self.step),
-                             step=self.step, light=b.get("light"))
+                             step=self.step, light=b.get("light"), teacher=b.get("teacher"))
         loss = out["loss"].float()
         finite = torch.isfinite(loss).float()
         if self.world > 1:  # every rank must agree to skip, or DDP would deadlock
@@ -259,7 +265,7 @@ class Trainer:
         self.bad_steps = 0
         logged = {"loss": loss.item()} | ({"lr_scale": scale} if scale < 1 else {})
         logged.update({k: float(out[k].detach()) for k in TERMS if k in out})
-        logged.update({k: float(out[k]) for k in ("automask_frac", "align_cost_ratio") if k in out})
+        logged.update({k: float(out[k]) for k in ("automask_frac", "align_cost_ratio", "teacher_frac") if k in out})
         return logged
 
     # -- the loop ----------------------------------------------------------------------

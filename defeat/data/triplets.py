@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..geometry import invert_transform
 from .sequence import Sequence, scale_intrinsics
 
 
@@ -54,10 +55,12 @@ class TripletSet:
         frame_gap: k.
         light: estimate the camera's own light of each night sequence (:func:`camera_light`; ``data.camera_light``),
             returned by :meth:`batch` as "light".
+        teacher: per sequence (N - k, 4, 4) ``T_{t+k}_t`` of its frame pairs from two-view geometry, NaN where a pair
+            has none (``loss.pose_teacher``; defeat.pose_teacher), returned by :meth:`batch` as "teacher"; or None.
     """
 
     def __init__(self, sequences: Seq[Sequence], size: tuple[int, int], frame_gap: int = 1,
-                 light: bool = False) -> None:
+                 light: bool = False, teacher: Seq[torch.Tensor] | None = None) -> None:
         self.size = (int(size[0]), int(size[1]))
         self.images: list[torch.Tensor] = []   # per sequence (N, 3, h, w) float32
         self.K: list[torch.Tensor] = []        # per sequence (3, 3) float32 at network resolution
@@ -75,6 +78,11 @@ class TripletSet:
                 self.light.append(camera_light(self.images[-1]) if seq.condition == "night"
                                   else torch.ones(1, *self.size))
         self.gap = frame_gap
+        self.teacher = None if teacher is None else [torch.as_tensor(T, dtype=torch.float32) for T in teacher]
+        if self.teacher is not None:
+            bad = [seq.name for seq, T in zip(sequences, self.teacher) if T.shape != (len(seq) - frame_gap, 4, 4)]
+            if len(self.teacher) != len(sequences) or bad:
+                raise ValueError(f"teacher poses must give (N - {frame_gap}, 4, 4) per sequence; wrong for {bad or 'the count'}")
 
     def __len__(self) -> int:
         return len(self.index)
@@ -83,11 +91,12 @@ class TripletSet:
         """Stack triplets ``ids``.
 
         Returns:
-            dict with "images" (B, 3, 3, h, w) ordered (t-k, t, t+k) and "K" (B, 3, 3), and with ``light`` set
-            "light" (B, 1, h, w). Flipped samples (``flip[b]`` true) mirror all three frames (and their light)
-            and move cx accordingly.
+            dict with "images" (B, 3, 3, h, w) ordered (t-k, t, t+k) and "K" (B, 3, 3), with ``light`` set
+            "light" (B, 1, h, w), and with ``teacher`` set "teacher" (B, 2, 4, 4), ``T_{t-k}_t`` and ``T_{t+k}_t``.
+            Flipped samples (``flip[b]`` true) mirror all three frames (and their light and teacher poses) and
+            move cx accordingly.
         """
-        imgs, Ks, lights = [], [], []
+        imgs, Ks, lights, teach = [], [], [], []
         for b, i in enumerate(ids):
             s, t = self.index[i]
             trip = self.images[s][[t - self.gap, t, t + self.gap]]
@@ -97,10 +106,19 @@ class TripletSet:
             Ks.append(K)
             if self.light is not None:
                 lights.append(self.light[s].flip(-1) if flipped else self.light[s])
+            if self.teacher is not None:
+                T = self.teacher[s]
+                pair = torch.stack([invert_transform(T[t - self.gap][None])[0], T[t]])  # NaN stays NaN
+                teach.append(MIRROR @ pair @ MIRROR if flipped else pair)
         out = {"images": torch.stack(imgs), "K": torch.stack(Ks)}
         if self.light is not None:
             out["light"] = torch.stack(lights)
+        if self.teacher is not None:
+            out["teacher"] = torch.stack(teach)
         return out
+
+
+MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))  # a pose seen in left-right mirrored images: M T M
 
 
 def maybe_flip(trip: torch.Tensor, K: torch.Tensor, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:

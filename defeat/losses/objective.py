@@ -165,7 +165,8 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
                      feats: dict[int, torch.Tensor] | None, cfg: LossConfig,
                      generator: torch.Generator | None = None,
                      feat_warp_scale: float = 1.0,
-                     warp_feats: dict[int, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+                     warp_feats: dict[int, torch.Tensor] | None = None,
+                     teacher: dict[int, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """Total DeFeat-Net loss for one batch (see the module docstring for the fine print).
 
     Args:
@@ -181,12 +182,16 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
             learned something worth warping; the reported "feat_warp" stays unweighted).
         warp_feats: {-1, 0, 1} -> (B, m, H, W) maps for L_F in place of ``feats`` (``loss.feat_warp_input``),
             or None: L_F compares ``feats``.
+        teacher: {-1, 1} -> (B, 4, 4) the teacher's ``T_{t+k}_t`` (``loss.pose_teacher``; defeat.pose_teacher),
+            NaN where a pair has none, or None. Its rotation and direction, at PoseNet's length, replace PoseNet's
+            pose in the photometric loss and the contrastive positives.
     Returns:
         "loss" (weighted total), "photo", "smooth" (lambda applied), "feat_warp", "contrastive"
         (unweighted; zeros when features are off), "automask_frac", "pose_unmasked" (unweighted) when
         ``loss.pose_unmasked_weight`` > 0, "align_cost_ratio" (aligned over PoseNet's photometric cost) with
-        ``loss.pose_align`` or ``pose_align_weight``, and "pose_align" (unweighted) when that weight is > 0;
-        all scalars.
+        ``loss.pose_align`` or ``pose_align_weight``, "pose_align" (unweighted) when that weight is > 0, and with
+        ``teacher`` "pose_teacher" (unweighted PoseNet-to-teacher flow difference, px) and "teacher_frac" (the share
+        of pairs with a teacher pose); all scalars.
     """
     _check_inputs(images, disps, poses, K, feats, cfg)
     target = images[0]
@@ -205,6 +210,11 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         # rotation and direction aligned (detached); with keep_norm the length stays PoseNet's, with its gradient
         photo_poses = ({k: with_translation_norm(T, photo_poses[k]) for k, T in aligned[0].items()}
                        if cfg.pose_align_keep_norm else aligned[0])
+    taught = None
+    if teacher is not None:
+        taught = {k: teacher_pose(teacher[k], poses[k]) for k in SUPPORT}
+        photo_poses = {k: torch.where(taught[k][1][:, None, None], taught[k][0] if cfg.photo_trains_pose
+                                      else taught[k][0].detach(), photo_poses[k]) for k in SUPPORT}
     photo, smooth = [], []
     for s in range(cfg.num_scales):
         disp = disps[s]
@@ -247,8 +257,29 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
         if cfg.pose_align_weight > 0:
             out["pose_align"] = torch.stack([flow_difference(depth_d, K, poses[k], poses_d[k]) for k in SUPPORT]).mean()
             out["loss"] = out["loss"] + cfg.pose_align_weight * out["pose_align"]
+    if taught is not None:
+        depth_d = depth0.detach()
+        pulls = [flow_difference(depth_d[ok], K[ok], poses[k][ok], T[ok]) for k, (T, ok) in taught.items() if ok.any()]
+        out["pose_teacher"] = torch.stack(pulls).mean() if pulls else zero
+        out["teacher_frac"] = torch.stack([ok for _, ok in taught.values()]).float().mean()
+        if cfg.pose_teacher_weight > 0:
+            out["loss"] = out["loss"] + cfg.pose_teacher_weight * out["pose_teacher"]
     out["automask_frac"] = mask0.float().mean().detach()
     return out
+
+
+def teacher_pose(T_teacher: torch.Tensor, T_own: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The teacher's rotation and translation direction at the length of PoseNet's translation.
+
+    Args:
+        T_teacher: (B, 4, 4) teacher poses (any translation length), NaN where a pair has none.
+        T_own: (B, 4, 4) PoseNet's poses; the result's length is differentiable in them.
+    Returns:
+        (B, 4, 4) poses (``T_own`` where there is no teacher) and (B,) bool: has a teacher pose.
+    """
+    ok = torch.isfinite(T_teacher).flatten(1).all(dim=1)
+    safe = torch.where(ok[:, None, None], T_teacher.to(T_own.dtype), T_own.detach())
+    return torch.where(ok[:, None, None], with_translation_norm(safe, T_own), T_own), ok
 
 
 def _aligned_poses(images, disp0, poses, K, cfg):

@@ -545,3 +545,13 @@ def test_packed_state_carries_the_weight_average(tmp_path, data_root):
     small = tmp_path / "small.pt"
     assert state_main(["pack", "--run", str(run), "--out", str(small), "--weights", "float16", "--average", "none"]) == 0
     assert _state(small)["ema"] is None and small.stat().st_size < 0.8 * packed.stat().st_size
+
+
+def test_pose_teacher_trains_and_is_cached(tmp_path, data_root, monkeypatch):
+    monkeypatch.setenv("DEFEAT_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "teacher"
+    assert main(_args(out, data_root, 2, "loss.pose_teacher=essential", "loss.pose_teacher_weight=0.5")) == 0
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["pose_teacher"] >= 0 and 0 < r["teacher_frac"] <= 1 for r in rows)  # real KITTI pairs match
+    assert len(list((tmp_path / "cache" / "pose_teacher").glob("*.pt"))) == 1
+    assert main(_args(tmp_path / "bad", data_root, 1, "loss.pose_teacher_weight=0.5")) == 2  # no teacher to pull to
