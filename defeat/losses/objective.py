@@ -259,7 +259,9 @@ def defeat_objective(images: dict[int, torch.Tensor], disps: list[torch.Tensor],
             out["loss"] = out["loss"] + cfg.pose_align_weight * out["pose_align"]
     if taught is not None:
         depth_d = depth0.detach()
-        pulls = [flow_difference(depth_d[ok], K[ok], poses[k][ok], T[ok]) for k, (T, ok) in taught.items() if ok.any()]
+        # PoseNet's rotation and direction only: through its length the pull's minimum is no motion at all
+        unit = {k: with_translation_norm(poses[k], poses[k].detach()) for k in SUPPORT}
+        pulls = [flow_difference(depth_d[ok], K[ok], unit[k][ok], T[ok]) for k, (T, ok) in taught.items() if ok.any()]
         out["pose_teacher"] = torch.stack(pulls).mean() if pulls else zero
         out["teacher_frac"] = torch.stack([ok for _, ok in taught.values()]).float().mean()
         if cfg.pose_teacher_weight > 0:

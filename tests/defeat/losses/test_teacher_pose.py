@@ -82,3 +82,15 @@ def test_objective_warps_with_the_teacher_and_pulls_posenet_towards_it():
          + cfg.contrastive_weight * moved["contrastive"] + moved["pose_teacher"]).item(), rel=1e-5)
     moved["pose_teacher"].backward()
     assert aa.grad.abs().sum() > 0 and all(d.grad is None for d in disps)  # the pull trains the pose alone
+
+
+def test_the_pull_leaves_posenets_translation_length_alone():
+    images, disps, aa, tr, K, feats = _random_batch()
+    cfg = LossConfig(local_radius=(2.0, 6.0), global_min_dist=6.0, pose_teacher="essential", pose_teacher_weight=1.0)
+    other = {k: pose_vec_to_mat(torch.tensor([[0.0, 0.05, 0.0]] * 2), torch.tensor([[0.3, 0.0, 1.0]] * 2))
+             for k in (-1, 1)}
+    out = defeat_objective(images, disps, _poses(aa, tr), K, feats, cfg, torch.Generator().manual_seed(0), teacher=other)
+    out["pose_teacher"].backward()
+    # the gradient on each translation is orthogonal to it: the length is not pulled (towards no motion)
+    along = (tr.grad * tr.detach()).sum(dim=1) / tr.detach().norm(dim=1)
+    assert along.abs().max() < 1e-5 * tr.grad.norm() and tr.grad.norm() > 0
