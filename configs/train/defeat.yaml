@@ -77,6 +77,13 @@ loss:
   # usual layout) matches there. Without them the positional share rose again from the first steps even with the
   # local branch (docs/experiments.md, "Negatives in another image"). Not the official code's.
   other_image_negatives: 15
+  # From step 17485 of the committed run: the photometric loss and the contrastive positives warp with the rotation
+  # and direction of the essential matrix of the two frames' SIFT matches (defeat.pose_teacher; images only), at
+  # PoseNet's length, and PoseNet is pulled towards them. PoseNet gave every turn about 3 degrees and its direction
+  # was off; DispNet trained on such poses stayed far from what it reached on right ones (docs/experiments.md,
+  # "A teacher for PoseNet").
+  pose_teacher: essential
+  pose_teacher_weight: 0.5
   compile: true             # fuses Psi's and the contrastive hinge's elementwise chains (eager without a compiler)
 train:
   batch_size: 4
