@@ -36,7 +36,7 @@ from common.cli import guarded, positive_int
 from .checkpoint import save_atomic
 from .data.sequence import Sequence
 
-TEACHER_VERSION = 1
+TEACHER_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,8 @@ def pair_pose(feat0: tuple[np.ndarray, np.ndarray | None], feat1: tuple[np.ndarr
     params.randomGeneratorState = cfg.seed
     params.threshold, params.confidence, params.maxIterations = cfg.threshold_px, 0.9999, 10000
     params.score, params.loMethod, params.final_polisher = cv2.SCORE_METHOD_MAGSAC, cv2.LOCAL_OPTIM_SIGMA, cv2.MAGSAC
-    K = np.asarray(K, np.float64)
+    # contiguous: OpenCV misreads a strided view (a sequence's K is often one of its 3x4 projection matrix)
+    K = np.ascontiguousarray(K, dtype=np.float64)
     no_dist = np.zeros(5)
     try:
         E, mask = cv2.findEssentialMat(a, b, K, K, no_dist, no_dist, params)
