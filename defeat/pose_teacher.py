@@ -51,6 +51,11 @@ class TeacherConfig:
     seed: int = 0
 
 
+def detectors(cfg: TeacherConfig) -> tuple[cv2.SIFT, cv2.CLAHE]:
+    """The SIFT detector and the contrast equaliser that :func:`_keypoints` takes."""
+    return cv2.SIFT_create(nfeatures=cfg.max_keypoints), cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(8, 8))
+
+
 def _keypoints(img: np.ndarray, sift: cv2.SIFT, clahe: cv2.CLAHE) -> tuple[np.ndarray, np.ndarray | None]:
     """(H, W, 3) float RGB in [0, 1] -> keypoint positions (N, 2) float64 and SIFT descriptors (N, 128) or None."""
     grey = cv2.cvtColor(np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY)
@@ -103,8 +108,7 @@ def sequence_teacher(seq: Sequence, gap: int, cfg: TeacherConfig = TeacherConfig
         T (N - gap, 4, 4) float64: ``T_{t+gap}_t`` with a unit translation (NaN where the pair has none),
         inliers (N - gap,) int64.
     """
-    sift = cv2.SIFT_create(nfeatures=cfg.max_keypoints)
-    clahe = cv2.createCLAHE(clipLimit=cfg.clahe_clip, tileGridSize=(8, 8))
+    sift, clahe = detectors(cfg)
     feats = [_keypoints(seq.image(i), sift, clahe) for i in range(len(seq))]
     out = [pair_pose(feats[t], feats[t + gap], seq.K, cfg) for t in range(len(seq) - gap)]
     T = np.stack([o[0] for o in out]) if out else np.zeros((0, 4, 4))

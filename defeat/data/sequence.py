@@ -51,7 +51,8 @@ class Sequence:
         if n == 0:
             raise DatasetError(self.root, "sequence has no frames",
                                "check the folder holds the image files the reader expects")
-        self.K = np.asarray(self.K, dtype=np.float64)
+        # contiguous: readers often pass a view of a 3x4 projection matrix, which OpenCV misreads
+        self.K = np.ascontiguousarray(self.K, dtype=np.float64)
         if self.K.shape != (3, 3) or not np.isfinite(self.K).all() or self.K[0, 0] <= 0 or self.K[1, 1] <= 0:
             raise DatasetError(self.root, f"invalid intrinsics K={self.K.tolist()}",
                                "the calibration must give positive focal lengths")

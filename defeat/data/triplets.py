@@ -46,6 +46,9 @@ def camera_light(frames: torch.Tensor, sigma: float = 2.0) -> torch.Tensor:
     return torch.from_numpy(np.maximum(smooth / level, 1.0).astype(np.float32))[None]
 
 
+MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))  # a pose seen in left-right mirrored images: M T M
+
+
 class TripletSet:
     """All (t-k, t, t+k) triplets of one or more sequences, cached at network resolution.
 
@@ -116,9 +119,6 @@ class TripletSet:
         if self.teacher is not None:
             out["teacher"] = torch.stack(teach)
         return out
-
-
-MIRROR = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))  # a pose seen in left-right mirrored images: M T M
 
 
 def maybe_flip(trip: torch.Tensor, K: torch.Tensor, flip: bool) -> tuple[torch.Tensor, torch.Tensor]:

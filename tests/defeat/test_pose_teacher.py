@@ -116,15 +116,15 @@ def test_errors_against_the_ground_truth_and_the_command(drive, capsys):
 
 def test_intrinsics_as_a_strided_view_give_the_same_poses(drive):
     """A sequence's K is often a view into its 3x4 projection matrix; OpenCV must not see the strides."""
-    from defeat.pose_teacher import _keypoints, pair_pose
+    from defeat.pose_teacher import _keypoints, detectors, pair_pose
 
     P = np.zeros((3, 4))
     P[:, :3] = drive.K
     strided = P[:, :3]
     assert not strided.flags["C_CONTIGUOUS"]
-    sift, clahe = cv2.SIFT_create(nfeatures=3000), cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
-    f0, f1 = (_keypoints(drive.image(i), sift, clahe) for i in (0, 1))
     cfg = TeacherConfig()
+    sift, clahe = detectors(cfg)
+    f0, f1 = (_keypoints(drive.image(i), sift, clahe) for i in (0, 1))
     T_view, n_view = pair_pose(f0, f1, strided, cfg)
     T_copy, n_copy = pair_pose(f0, f1, np.array(drive.K, order="C"), cfg)
     assert n_view == n_copy and np.allclose(T_view, T_copy, atol=1e-12)

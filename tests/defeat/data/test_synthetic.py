@@ -169,6 +169,7 @@ def test_files_calibration_and_cache(runs, tmp_path):
     seq = read_synthetic(runs["night"])
     assert seq.condition == "night" and len(seq) == FRAMES and seq.size == SIZE
     assert np.allclose(seq.K, intrinsics(SIZE)) and np.isclose(seq.K[0, 0], 0.58 * SIZE[1])
+    assert seq.K.flags["C_CONTIGUOUS"]  # read from P2 (3x4): OpenCV misreads a strided view
     assert np.allclose(np.diff(seq.timestamps), 0.1)
     raw = cv2.imread(str(runs["night"] / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == SIZE
