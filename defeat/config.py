@@ -178,7 +178,7 @@ class LossConfig:
     # Two-view geometry as the pose the photometric loss and the contrastive positives warp with (defeat.pose_teacher):
     # the rotation and the translation's direction from the essential matrix of the two frames' SIFT matches, the
     # length PoseNet's (differentiable, so the depth's scale stays the networks' own); PoseNet's pose where a pair
-    # has too few inliers. PoseNet gives a turn a fixed few degrees and its direction is off, and DispNet trained
+    # has too few inliers. PoseNet under-turns on every turn and its direction is off, and DispNet trained
     # on such poses stays far from what it reaches on right ones (docs/experiments.md, "A teacher for PoseNet").
     # pose_teacher_weight: PoseNet's pull towards it (mean smooth-L1 flow difference, px), so that PoseNet itself
     # learns the turns. Self-supervised: the frames and intrinsics only; "none": off (the paper's objective).

@@ -1,13 +1,13 @@
 """Two-view geometry as PoseNet's teacher (``loss.pose_teacher: essential``).
 
-PoseNet regresses a turn as a fixed step of a few degrees, whatever the turn, and its translation's direction is
-off by about 20 degrees; with those poses DispNet's depth stays far from what the same network reaches when the
-photometric loss warps with the right rotation and direction (docs/experiments.md, "A teacher for PoseNet").
-The rotation and the direction of the translation of two frames of a video are what the essential matrix of
-their matched keypoints gives, and for the small motions between neighbouring frames it gives them to a small
-fraction of a degree. That needs the images and the intrinsics only: it is self-supervised, like the losses, and
-reads nothing of the renderer. The length of the translation, which the essential matrix does not fix, stays
-PoseNet's, so the depth's scale is the networks' own.
+PoseNet regresses a turn as a fixed step, whatever the turn, and its translation's direction is off; with those
+poses DispNet's depth stays far from what the same network reaches when the photometric loss warps with the right
+rotation and direction (docs/experiments.md, "A teacher for PoseNet"). The rotation and the direction of the
+translation of two frames of a video are what the essential matrix of their matched keypoints gives, and for the
+small motions between neighbouring frames it gives them far more precisely than PoseNet. That needs the images
+and the intrinsics only: it is self-supervised, like the losses, and reads nothing of the renderer. The length of
+the translation, which the essential matrix does not fix, stays PoseNet's, so the depth's scale is the networks'
+own.
 
 The teacher is computed once per training sequence (SIFT keypoints on the contrast-equalised frames at their
 stored resolution, ratio-tested nearest neighbours, MAGSAC++ with a fixed seed) and cached on disk, keyed by

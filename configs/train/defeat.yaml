@@ -79,7 +79,7 @@ loss:
   other_image_negatives: 15
   # From step 17485 of the committed run: the photometric loss and the contrastive positives warp with the rotation
   # and direction of the essential matrix of the two frames' SIFT matches (defeat.pose_teacher; images only), at
-  # PoseNet's length, and PoseNet is pulled towards them. PoseNet gave every turn about 3 degrees and its direction
+  # PoseNet's length, and PoseNet is pulled towards them. PoseNet under-turned on every turn and its direction
   # was off; DispNet trained on such poses stayed far from what it reached on right ones (docs/experiments.md,
   # "A teacher for PoseNet").
   pose_teacher: essential
